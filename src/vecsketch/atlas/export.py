@@ -1,0 +1,128 @@
+"""Pictures and videos of a trained atlas: what people look at.
+
+:func:`export_atlas` writes into ``out_dir``:
+
+- ``reconstruction.mp4``: the reconstructed clip; ``comparison.mp4``: input | reconstruction
+  (when the clip is given);
+- ``alpha.mp4``: the foreground alpha as grey levels;
+- ``atlas_foreground.png`` / ``atlas_background.png``: the atlas textures over [-1, 1]^2, and
+  ``atlas_foreground_used.png``: the foreground texture where some foreground pixel of the clip
+  lands (alpha > 0.5), checkerboard elsewhere;
+- ``frame_XXXX_reconstruction.png`` / ``frame_XXXX_alpha.png`` for a few frames;
+- ``psnr.json``: per-frame PSNR (and mask IoU) when the clip is given.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from vecsketch.atlas.model import LayeredAtlas
+from vecsketch.video import Clip, write_image, write_video
+
+
+@torch.no_grad()
+def atlas_texture(
+    atlas: LayeredAtlas, layer: str = "foreground", resolution: int = 512
+) -> torch.Tensor:
+    """The atlas texture of ``layer`` rendered over [-1, 1]^2: (3, R, R) in [0, 1], row = v."""
+    p = next(atlas.parameters())
+    c = (torch.arange(resolution, dtype=p.dtype, device=p.device) + 0.5) * (2.0 / resolution) - 1
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    uv = torch.stack((u, v), -1).reshape(-1, 2)
+    rgb = torch.cat([atlas.atlas_colour(ch, layer) for ch in uv.split(65536)])
+    return rgb.t().reshape(3, resolution, resolution).clamp(0, 1)
+
+
+@torch.no_grad()
+def atlas_coverage(
+    atlas: LayeredAtlas, resolution: int = 512, threshold: float = 0.5
+) -> torch.Tensor:
+    """Where foreground pixels (alpha > threshold) land in the foreground atlas: (1, R, R) bool."""
+    p = next(atlas.parameters())
+    cover = torch.zeros(resolution * resolution, dtype=torch.bool, device=p.device)
+    ys, xs = torch.meshgrid(
+        torch.arange(atlas.height, dtype=p.dtype, device=p.device) + 0.5,
+        torch.arange(atlas.width, dtype=p.dtype, device=p.device) + 0.5,
+        indexing="ij",
+    )
+    xy = torch.stack((xs, ys), -1).reshape(-1, 2)
+    for t in range(atlas.num_frames):
+        fg = atlas.alpha(t).reshape(-1) > threshold
+        if not fg.any():
+            continue
+        uv = atlas.map_foreground(xy[fg], t)
+        ij = ((uv + 1) * (resolution / 2)).floor().long().clamp(0, resolution - 1)
+        cover[ij[:, 1] * resolution + ij[:, 0]] = True
+    # Close the one-texel gaps left between splatted pixels.
+    c = cover.view(1, 1, resolution, resolution).float()
+    c = torch.nn.functional.max_pool2d(c, 3, 1, 1)
+    return c[0] > 0
+
+
+def _checker(res: int, dtype, device) -> torch.Tensor:
+    i = torch.arange(res, device=device) // 16
+    board = ((i[:, None] + i[None, :]) % 2).to(dtype)
+    return (0.8 + 0.15 * board).expand(3, res, res)
+
+
+def export_atlas(
+    atlas: LayeredAtlas,
+    out_dir: str | os.PathLike,
+    clip: Clip | None = None,
+    *,
+    frames: Sequence[int] | None = None,
+    atlas_resolution: int = 512,
+    fps: float | None = None,
+    videos: bool = True,
+) -> dict[str, Path]:
+    """Write reconstruction/alpha videos, atlas textures, a few frames and PSNR (see module doc).
+
+    Returns a dict name -> path of everything written.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    if clip is not None:
+        atlas._check_clip(clip)
+    rec, alp = [], []
+    for t in range(atlas.num_frames):
+        r = atlas.render(t)
+        rec.append(r["rgb"].cpu())
+        alp.append(r["alpha"].cpu())
+    rec_t, alp_t = torch.stack(rec), torch.stack(alp)
+    rate = fps if fps is not None else (clip.fps if clip is not None else 24.0)
+    if videos:
+        written["reconstruction.mp4"] = write_video(out / "reconstruction.mp4", rec_t, rate)
+        written["alpha.mp4"] = write_video(out / "alpha.mp4", alp_t, rate)
+        if clip is not None:
+            both = torch.cat((clip.frames.detach().cpu().to(rec_t.dtype), rec_t), dim=3)
+            written["comparison.mp4"] = write_video(out / "comparison.mp4", both, rate)
+    if frames is None:
+        frames = sorted({0, atlas.num_frames // 2, atlas.num_frames - 1})
+    for t in frames:
+        written[f"frame_{t:04d}_reconstruction.png"] = write_image(
+            out / f"frame_{t:04d}_reconstruction.png", rec_t[t]
+        )
+        written[f"frame_{t:04d}_alpha.png"] = write_image(
+            out / f"frame_{t:04d}_alpha.png", alp_t[t]
+        )
+    fg = atlas_texture(atlas, "foreground", atlas_resolution).cpu()
+    bg = atlas_texture(atlas, "background", atlas_resolution).cpu()
+    written["atlas_foreground.png"] = write_image(out / "atlas_foreground.png", fg)
+    written["atlas_background.png"] = write_image(out / "atlas_background.png", bg)
+    cov = atlas_coverage(atlas, atlas_resolution).cpu()
+    used = torch.where(cov, fg, _checker(atlas_resolution, fg.dtype, fg.device))
+    written["atlas_foreground_used.png"] = write_image(out / "atlas_foreground_used.png", used)
+    if clip is not None:
+        report = {"psnr": [float(v) for v in atlas.psnr(clip)]}
+        if clip.masks is not None:
+            report["mask_iou"] = [float(v) for v in atlas.mask_iou(clip)]
+        path = out / "psnr.json"
+        path.write_text(json.dumps(report, indent=1))
+        written["psnr.json"] = path
+    return written

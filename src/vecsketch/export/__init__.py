@@ -1,0 +1,55 @@
+"""Outputs and applications of sketch videos.
+
+Outputs (docs/export.md):
+
+- :func:`animated_svg` / :func:`animated_svg_string`: one SVG that plays in browsers (SMIL).
+- :func:`frame_svgs` / :func:`frame_svg_string`: one editable static SVG per frame.
+- :func:`render`: strokes and fills of frames, by our rasterizer (what every raster export shows).
+- :func:`write_png_frames`, :func:`write_mp4`, :func:`write_webm`, :func:`write_gif`: previews.
+- :func:`overlay_frames`: the sketch over the clip's frames; :func:`contact_sheet`: one picture.
+- :func:`html_page`: input | sketch | overlay side by side, relative links.
+- :func:`export_all`: all of the above into one folder.
+
+Applications (docs/applications.md), each returning a new SketchVideo unless noted:
+:func:`recolor`, :func:`scale_widths`, :func:`resize`, :func:`fill_closed` (fills stored in
+``video.meta["fills"]``, see :class:`Fills`), and :func:`on_background` (frames).
+"""
+
+from vecsketch.export.animated_svg import animated_svg, animated_svg_string, key_times
+from vecsketch.export.applications import fill_closed, recolor, resize, scale_widths
+from vecsketch.export.bundle import DEFAULT_FORMATS, FORMATS, export_all
+from vecsketch.export.color import NAMED_COLORS, parse_color
+from vecsketch.export.composite import contact_sheet, on_background, overlay_frames
+from vecsketch.export.fill_raster import fill_coverage, paint_fills, polygonize
+from vecsketch.export.fills import (
+    FILL_RULES,
+    Fills,
+    closed_strokes,
+    get_fills,
+    self_intersecting,
+    with_fills,
+)
+from vecsketch.export.frame_svg import frame_svg_string, frame_svgs
+from vecsketch.export.html import html_page
+from vecsketch.export.previews import (
+    gif_durations,
+    write_gif,
+    write_mp4,
+    write_png_frames,
+    write_webm,
+)
+from vecsketch.export.render import render
+
+__all__ = [
+    "animated_svg", "animated_svg_string", "key_times",
+    "frame_svgs", "frame_svg_string",
+    "render",
+    "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations",
+    "overlay_frames", "on_background", "contact_sheet",
+    "html_page",
+    "export_all", "FORMATS", "DEFAULT_FORMATS",
+    "recolor", "scale_widths", "resize", "fill_closed",
+    "Fills", "FILL_RULES", "get_fills", "with_fills", "closed_strokes", "self_intersecting",
+    "fill_coverage", "paint_fills", "polygonize",
+    "parse_color", "NAMED_COLORS",
+]  # fmt: skip

@@ -1,0 +1,149 @@
+"""``export_all``: every output format of a sketch video into one folder.
+
+Layout of ``out_dir`` (keys of the returned dict in brackets)::
+
+    sketch.npz        [npz]         the SketchVideo itself, lossless (fills in its meta)
+    sketch.svg        [svg]         animated SVG (SMIL), plays in browsers
+    svg/frame_00000.svg ... [svg_frames]  one editable SVG per frame (folder)
+    png/frame_00000.png ... [png]         our rendering of each frame (folder)
+    sketch.mp4        [mp4]         mp4v (desktop players)
+    sketch.webm       [webm]        VP8 (browsers)
+    sketch.gif        [gif]         animated GIF
+    input.{mp4,webm,gif}   [input_mp4, ...]    the clip, when ``clip`` is given
+    overlay.{mp4,webm,gif} [overlay_mp4, ...]  the sketch over the clip, when ``clip`` is given
+    preview.png       [preview]     contact sheet: a few frames, input | sketch | overlay
+    index.html        [html]        input | sketch | overlay side by side
+
+``html`` brings in what it links: ``svg``, and with a clip ``webm`` unless ``gif`` is requested.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from vecsketch._checks import describe
+from vecsketch.export.animated_svg import animated_svg
+from vecsketch.export.composite import contact_sheet, overlay_frames
+from vecsketch.export.fills import require_video
+from vecsketch.export.frame_svg import frame_svgs
+from vecsketch.export.html import html_page
+from vecsketch.export.previews import write_gif, write_mp4, write_png_frames, write_webm
+from vecsketch.export.render import render
+from vecsketch.sketch_video import SketchVideo
+from vecsketch.video import Clip, write_image
+
+__all__ = ["export_all", "FORMATS", "DEFAULT_FORMATS"]
+
+FORMATS = ("npz", "svg", "svg_frames", "png", "mp4", "webm", "gif", "preview", "html")
+DEFAULT_FORMATS = FORMATS
+_MOVIES = {"mp4": write_mp4, "webm": write_webm, "gif": write_gif}
+
+
+def _formats(formats: Iterable[str] | str, has_clip: bool) -> list[str]:
+    if isinstance(formats, str):
+        formats = [f.strip() for f in formats.split(",") if f.strip()]
+    try:
+        wanted = set(formats)
+    except TypeError as exc:
+        raise TypeError(f"formats must be names from {FORMATS}, got {describe(formats)}") from exc
+    unknown = sorted(str(f) for f in wanted - set(FORMATS))
+    if unknown:
+        raise ValueError(f"formats: unknown {unknown}; choose from {', '.join(FORMATS)}")
+    if not wanted:
+        raise ValueError(f"formats must name at least one of {', '.join(FORMATS)}")
+    if "html" in wanted:
+        wanted.add("svg")
+        if has_clip and not wanted & {"webm", "gif"}:
+            wanted.add("webm")
+    return [f for f in FORMATS if f in wanted]
+
+
+def export_all(
+    video: SketchVideo,
+    out_dir: str | os.PathLike,
+    *,
+    clip: Clip | torch.Tensor | None = None,
+    formats: Iterable[str] | str = DEFAULT_FORMATS,
+    scale: float = 1.0,
+    overlay_opacity: float = 1.0,
+    progress: bool = True,
+) -> dict[str, Path]:
+    """Write the sketch video in every requested format (see the module docstring).
+
+    Args:
+        video: points (T, N, 4, 2) on an H x W canvas (fills in ``meta`` honoured everywhere).
+        out_dir: output folder (created; existing files of the same names are replaced).
+        clip: the input clip (a :class:`~vecsketch.video.Clip` or frames (T, 3, H, W) in
+            [0, 1]) for the input and overlay movies; None leaves them out.
+        formats: names from :data:`FORMATS` (or one comma-separated string).
+        scale: the sketch's raster previews (PNG frames, sketch movies) are rendered at this
+            scale (vector: sharp at any scale); input and overlay movies are at the clip's size.
+        overlay_opacity: stroke opacity in the overlay, in [0, 1].
+        progress: show a tqdm progress bar (stderr), one step per file or folder.
+    Returns:
+        {key: path} for everything written, in the order above.
+    """
+    require_video("video", video)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+        raise ValueError(f"scale must be a float > 0, got {scale!r}")
+    fmts = _formats(formats, clip is not None)
+    frames = None
+    if clip is not None:
+        frames = clip.frames if isinstance(clip, Clip) else clip
+        if not isinstance(frames, torch.Tensor):
+            raise TypeError(f"clip must be a Clip or frames (T, 3, H, W), got {describe(clip)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    movies = [f for f in ("mp4", "webm", "gif") if f in fmts]
+    steps = len(fmts) + (2 * len(movies) if frames is not None else 0)
+    out: dict[str, Path] = {}
+    with tqdm(total=steps, desc="export", unit="file", disable=not progress) as bar:
+
+        def step(key: str, fn, *args, **kwargs) -> None:
+            bar.set_postfix_str(key)
+            out[key] = fn(*args, **kwargs)
+            bar.update()
+
+        # Overlay first: it validates the clip before anything is written.
+        over = (
+            overlay_frames(video, frames, opacity=overlay_opacity) if frames is not None else None
+        )
+        sketch = render(video, scale=scale) if {"png", *movies} & set(fmts) else None
+        for f in fmts:
+            if f == "npz":
+                step("npz", video.save, out_dir / "sketch.npz")
+            elif f == "svg":
+                step("svg", animated_svg, video, out_dir / "sketch.svg")
+            elif f == "svg_frames":
+                bar.set_postfix_str(f)
+                frame_svgs(video, out_dir / "svg")
+                out["svg_frames"] = out_dir / "svg"
+                bar.update()
+            elif f == "png":
+                bar.set_postfix_str(f)
+                write_png_frames(sketch, out_dir / "png")
+                out["png"] = out_dir / "png"
+                bar.update()
+            elif f in _MOVIES:
+                step(f, _MOVIES[f], sketch, out_dir / f"sketch.{f}", fps=video.fps)
+
+        if frames is not None:
+            for f in movies:
+                step(f"input_{f}", _MOVIES[f], frames, out_dir / f"input.{f}", fps=video.fps)
+            for f in movies:
+                step(f"overlay_{f}", _MOVIES[f], over, out_dir / f"overlay.{f}", fps=video.fps)
+        if "preview" in fmts:
+            step("preview", write_image, out_dir / "preview.png",
+                 contact_sheet(video, frames).clamp(0, 1))  # fmt: skip
+        if "html" in fmts:
+            media = next((f for f in ("webm", "gif") if f in movies), None)
+            linked = frames is not None and media is not None
+            original = f"input.{media}" if linked else None
+            overlay = f"overlay.{media}" if linked else None
+            step("html", html_page, out_dir, original=original, overlay=overlay)
+    return out

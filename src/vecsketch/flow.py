@@ -1,0 +1,204 @@
+"""Dense optical flow between consecutive frames, with forward-backward consistency masks.
+
+Flow comes from OpenCV (DIS by default, or Farneback) on 8-bit grey frames. ``forward[t]`` is the
+flow from frame t to frame t+1 sampled at the pixel centres of frame t, ``backward[t]`` the flow
+from frame t+1 back to frame t sampled at the pixel centres of frame t+1, both (dx, dy) in pixels.
+A pixel x of frame a is kept (``forward_mask`` / ``backward_mask``) when the round trip closes:
+``|f_ab(x) + f_ba(x + f_ab(x))| < threshold`` (1 px by default), with f_ba read bilinearly, and
+``x + f_ab(x)`` lies inside the frame.
+
+Results are cached on disk (``$VECSKETCH_CACHE`` or ``~/.cache/vecsketch``, folder ``flow``),
+keyed by a SHA-256 of the 8-bit frames and every parameter, so a second run on the same clip
+loads them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vecsketch._checks import describe, require_float, require_tensor
+from vecsketch.video import Clip
+
+METHODS = ("dis", "farneback")
+CACHE_ENV = "VECSKETCH_CACHE"
+_CACHE_VERSION = "flow-v1"
+
+
+@dataclass
+class FlowField:
+    """Forward/backward flow of a T-frame clip (float32 tensors on the CPU).
+
+    - ``forward``: (T-1, 2, H, W) flow t -> t+1 at the pixels of frame t, (dx, dy) pixels.
+    - ``backward``: (T-1, 2, H, W) flow t+1 -> t at the pixels of frame t+1.
+    - ``forward_mask``, ``backward_mask``: (T-1, 1, H, W) bool, forward-backward consistent.
+    """
+
+    forward: torch.Tensor
+    backward: torch.Tensor
+    forward_mask: torch.Tensor
+    backward_mask: torch.Tensor
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.forward.shape[0])
+
+
+def _cv2():
+    try:
+        import cv2
+    except ImportError as exc:
+        raise ImportError("optical flow needs OpenCV: pip install opencv-python-headless") from exc
+    return cv2
+
+
+def default_cache_dir() -> Path:
+    """``$VECSKETCH_CACHE/flow`` if set, else ``~/.cache/vecsketch/flow``."""
+    base = os.environ.get(CACHE_ENV)
+    return (Path(base) if base else Path.home() / ".cache" / "vecsketch") / "flow"
+
+
+def _to_gray_u8(frames: torch.Tensor) -> np.ndarray:
+    """(T, 3, H, W) float in [0, 1] -> (T, H, W) uint8 luma (Rec. 601)."""
+    x = frames.detach().to("cpu", torch.float64).clamp(0, 1)
+    y = 0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]
+    return (y * 255.0 + 0.5).floor().to(torch.uint8).numpy()
+
+
+def _pair_flow(a: np.ndarray, b: np.ndarray, method: str) -> np.ndarray:
+    """Flow (H, W, 2) float32 from grey frame ``a`` to ``b`` (both (H, W) uint8)."""
+    cv2 = _cv2()
+    if method == "dis":
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        # Finer patches and more refinement than the preset: these clips are small, and the
+        # atlas needs sub-pixel flow more than speed here.
+        dis.setPatchSize(8)
+        dis.setPatchStride(3)
+        dis.setVariationalRefinementIterations(10)
+        return dis.calc(a, b, None)
+    return cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 4, 15, 5, 5, 1.1, 0)
+
+
+def compute_pair_flows(gray: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """Raw flows for consecutive grey frames (T, H, W) uint8: forward, backward (T-1, H, W, 2)."""
+    fwd = np.stack([_pair_flow(gray[t], gray[t + 1], method) for t in range(len(gray) - 1)])
+    bwd = np.stack([_pair_flow(gray[t + 1], gray[t], method) for t in range(len(gray) - 1)])
+    return fwd.astype(np.float32), bwd.astype(np.float32)
+
+
+def sample_bilinear(field: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample ``field`` (B, C, H, W) at pixel positions ``xy`` (B, N, 2) -> (B, N, C).
+
+    Pixel (i, j) has its centre at (x, y) = (j + 0.5, i + 0.5); outside the frame the border
+    value is used.
+    """
+    b, c, h, w = field.shape
+    gx = xy[..., 0] * (2.0 / w) - 1.0
+    gy = xy[..., 1] * (2.0 / h) - 1.0
+    grid = torch.stack((gx, gy), dim=-1)[:, None]  # (B, 1, N, 2)
+    out = torch.nn.functional.grid_sample(
+        field, grid.to(field.dtype), mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return out[:, :, 0].transpose(1, 2)
+
+
+def consistency_mask(
+    f_ab: torch.Tensor, f_ba: torch.Tensor, threshold: float = 1.0
+) -> torch.Tensor:
+    """Forward-backward check: keep x where ``|f_ab(x) + f_ba(x + f_ab(x))| < threshold``.
+
+    Args:
+        f_ab: (B, 2, H, W) flow from frame a to b at the pixels of a, (dx, dy) pixels.
+        f_ba: (B, 2, H, W) flow from b to a at the pixels of b.
+        threshold: round-trip error in pixels below which a pixel is kept.
+
+    Returns:
+        (B, 1, H, W) bool; False also where ``x + f_ab(x)`` leaves the frame.
+    """
+    require_float("f_ab", require_tensor("f_ab", f_ab))
+    require_float("f_ba", require_tensor("f_ba", f_ba))
+    if f_ab.dim() != 4 or f_ab.shape[1] != 2 or f_ab.shape != f_ba.shape:
+        raise ValueError(
+            "f_ab and f_ba must both have shape (B, 2, H, W), got "
+            f"{describe(f_ab)} and {describe(f_ba)}"
+        )
+    b, _, h, w = f_ab.shape
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=f_ab.dtype, device=f_ab.device) + 0.5,
+        torch.arange(w, dtype=f_ab.dtype, device=f_ab.device) + 0.5,
+        indexing="ij",
+    )
+    target = torch.stack((xs, ys), dim=0)[None] + f_ab  # (B, 2, H, W)
+    pts = target.flatten(2).transpose(1, 2)  # (B, HW, 2)
+    back = sample_bilinear(f_ba, pts).transpose(1, 2).reshape(b, 2, h, w)
+    err = (f_ab + back).norm(dim=1, keepdim=True)
+    inside = (
+        (target[:, :1] >= 0) & (target[:, :1] <= w) & (target[:, 1:] >= 0) & (target[:, 1:] <= h)
+    )
+    return (err < threshold) & inside
+
+
+def _cache_key(gray: np.ndarray, method: str, threshold: float) -> str:
+    h = hashlib.sha256()
+    h.update(f"{_CACHE_VERSION}|{method}|{threshold!r}|{gray.shape}".encode())
+    h.update(np.ascontiguousarray(gray).tobytes())
+    return h.hexdigest()[:32]
+
+
+def compute_flow(
+    frames: torch.Tensor | Clip,
+    *,
+    method: str = "dis",
+    threshold: float = 1.0,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+) -> FlowField:
+    """Forward and backward flow between consecutive frames, with consistency masks.
+
+    Args:
+        frames: a :class:`~vecsketch.video.Clip` or frames (T, 3, H, W) float in [0, 1], T >= 2.
+        method: ``"dis"`` (OpenCV DIS, default) or ``"farneback"``.
+        threshold: forward-backward round-trip tolerance in pixels (see :func:`consistency_mask`).
+        cache: read/write the on-disk cache.
+        cache_dir: cache folder; default :func:`default_cache_dir`.
+
+    Returns:
+        a :class:`FlowField` of float32 CPU tensors (forward/backward (T-1, 2, H, W), masks
+        (T-1, 1, H, W) bool).
+    """
+    frames = getattr(frames, "frames", frames)
+    require_float("frames", require_tensor("frames", frames))
+    if frames.dim() != 4 or frames.shape[1] != 3 or frames.shape[0] < 2:
+        raise ValueError(f"frames must have shape (T, 3, H, W) with T >= 2, got {describe(frames)}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not threshold > 0:
+        raise ValueError(f"threshold must be > 0 pixels, got {threshold}")
+    _cv2()  # fail early with the install hint
+    gray = _to_gray_u8(frames)
+    path = None
+    if cache:
+        folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        path = folder / f"{_cache_key(gray, method, threshold)}.npz"
+        if path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    return FlowField(*(torch.from_numpy(z[k]) for k in ("f", "b", "fm", "bm")))
+            except (OSError, ValueError, KeyError):
+                pass  # corrupted cache entry: recompute and overwrite it
+    fwd_np, bwd_np = compute_pair_flows(gray, method)
+    fwd = torch.from_numpy(fwd_np).permute(0, 3, 1, 2).contiguous()
+    bwd = torch.from_numpy(bwd_np).permute(0, 3, 1, 2).contiguous()
+    fm = consistency_mask(fwd, bwd, threshold)
+    bm = consistency_mask(bwd, fwd, threshold)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + f".tmp{os.getpid()}.npz")
+        np.savez(tmp, f=fwd.numpy(), b=bwd.numpy(), fm=fm.numpy(), bm=bm.numpy())
+        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+    return FlowField(fwd, bwd, fm, bm)

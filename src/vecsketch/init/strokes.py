@@ -1,0 +1,230 @@
+"""Stroke initialisation: where strokes start, their initial shape, and how they span frames.
+
+Cross-frame initialisation (the paper's): per frame t, score pixels by
+``saliency_t * (1 - XDoG(frame_t))`` (times the foreground mask when masks are given, so strokes
+start on the object whose atlas the losses use) and draw N candidate points
+(:func:`~vecsketch.init.sampling.sample_points`). Of the N x T candidates, N are drawn uniformly
+without replacement: stroke n's *source* is candidate c_n in frame f_n. Each stroke is built
+around its point (:func:`random_walk_strokes`) and copied to every frame at the same (x, y); the
+warm-up (:func:`~vecsketch.init.warmup.warmup`) then moves every copy to the corresponding
+position through the atlas.
+
+(The reference code instead gives stroke n the n-th candidate of a uniformly drawn frame, with
+replacement over frames; both pick each source frame with probability 1/T.)
+
+Frame-wise initialisation (the frame-wise baseline): each frame draws its own N points and
+strokes, unrelated between frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from vecsketch._checks import (
+    describe,
+    require_float,
+    require_positive_int,
+    require_range,
+    require_shape,
+    require_tensor,
+    same_device,
+)
+from vecsketch.init.saliency import clip_saliency, fallback_saliency
+from vecsketch.init.sampling import sample_points
+from vecsketch.init.xdog import xdog
+
+__all__ = ["random_walk_strokes", "stroke_probability", "cross_frame_init", "framewise_init"]
+
+SaliencyLike = (
+    torch.Tensor | nn.Module | Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor] | None
+)
+
+
+def random_walk_strokes(
+    starts: torch.Tensor,
+    *,
+    height: int,
+    width: int,
+    step: float = 0.025,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Cubic strokes grown from their first control point by a random walk.
+
+    ``P_0 = start``, ``P_{k+1} = P_k + (U(-step, step) * width, U(-step, step) * height)`` for
+    k = 0, 1, 2 (the reference: ``radius 0.05 * (rand - 0.5)`` of the canvas per point).
+
+    Args:
+        starts: (N, 2) float, pixels (x right, y down).
+        height, width: canvas size in pixels.
+        step: largest move per point as a fraction of the canvas.
+        generator: a ``torch.Generator`` on ``starts``' device.
+    Returns:
+        (N, 4, 2), starts' dtype and device.
+    """
+    starts = require_float("starts", require_tensor("starts", starts))
+    require_shape("starts", starts, (None, 2), "(N, 2)")
+    require_positive_int("height", height)
+    require_positive_int("width", width)
+    if not (isinstance(step, (int, float)) and math.isfinite(step) and step >= 0):
+        raise ValueError(f"step must be a number >= 0, got {step!r}")
+    n = starts.shape[0]
+    u = torch.rand(n, 3, 2, generator=generator, device=starts.device, dtype=starts.dtype)
+    scale = torch.tensor([width, height], dtype=starts.dtype, device=starts.device)
+    moves = (2.0 * u - 1.0) * step * scale
+    walk = torch.cumsum(moves, dim=1)
+    return torch.cat([starts[:, None], starts[:, None] + walk], dim=1)
+
+
+def _check_frames(frames: object) -> torch.Tensor:
+    frames = require_float("frames", require_tensor("frames", frames))
+    require_shape("frames", frames, (None, 3, None, None), "(T, 3, H, W)")
+    require_range("frames", frames, 0.0, 1.0)
+    return frames
+
+
+def _check_masks(masks: object, frames: torch.Tensor) -> torch.Tensor | None:
+    if masks is None:
+        return None
+    masks = require_tensor("masks", masks)
+    t, _, h, w = frames.shape
+    if masks.dim() == 4 and masks.shape[1] == 1:  # a Clip's (T, 1, H, W) masks
+        masks = masks[:, 0]
+    require_shape("masks", masks, (t, h, w), f"(T, H, W) or (T, 1, H, W) = ({t}, {h}, {w})")
+    same_device("masks", masks, "frames", frames)
+    masks = masks.to(frames.dtype)
+    require_range("masks", masks, 0.0, 1.0)
+    return masks
+
+
+def stroke_probability(
+    frames: torch.Tensor,
+    *,
+    saliency: SaliencyLike = None,
+    masks: torch.Tensor | None = None,
+    use_xdog: bool = True,
+) -> torch.Tensor:
+    """Per-frame sampling scores ``saliency * (1 - XDoG) * mask``.
+
+    Args:
+        frames: (T, 3, H, W) RGB in [0, 1].
+        saliency: None (:func:`fallback_saliency`), a (T, H, W) tensor of precomputed maps, a ViT
+            tower with ``cls_attention`` (:func:`clip_saliency`), or a callable
+            ``f(image (3, H, W), mask (H, W) or None) -> (H, W)``.
+        masks: (T, H, W) foreground masks in [0, 1], or None.
+        use_xdog: multiply by ``1 - XDoG`` (the reference does).
+    Returns:
+        (T, H, W) scores >= 0, frames' dtype and device.
+    """
+    frames = _check_frames(frames)
+    masks = _check_masks(masks, frames)
+    t, _, h, w = frames.shape
+    if saliency is None:
+        sal = fallback_saliency(frames, masks)
+    elif isinstance(saliency, torch.Tensor):
+        require_shape("saliency", saliency, (t, h, w), f"(T, H, W) = ({t}, {h}, {w})")
+        same_device("saliency", saliency, "frames", frames)
+        sal = saliency.to(frames.dtype)
+        if bool((sal < 0).any()) or not bool(torch.isfinite(sal).all()):
+            raise ValueError("saliency must be finite and >= 0")
+    elif callable(getattr(saliency, "cls_attention", None)):
+        sal = clip_saliency(frames, saliency, mask=masks)
+    elif callable(saliency):
+        maps = []
+        for i in range(t):
+            s = saliency(frames[i], None if masks is None else masks[i])
+            if not isinstance(s, torch.Tensor) or s.shape != (h, w):
+                raise ValueError(f"saliency(frame, mask) must return ({h}, {w}), got {describe(s)}")
+            maps.append(s.to(frames.dtype))
+        sal = torch.stack(maps)
+    else:
+        raise TypeError(
+            "saliency must be None, a (T, H, W) tensor, a ViT tower or a callable, got "
+            f"{describe(saliency)}"
+        )
+    prob = sal.clamp(min=0)
+    if use_xdog:
+        prob = prob * (1.0 - xdog(frames))
+    if masks is not None:
+        prob = prob * masks
+    return prob
+
+
+def _sample_all(
+    prob: torch.Tensor, n: int, temperature: float, generator: torch.Generator | None
+) -> torch.Tensor:
+    out = []
+    for i in range(prob.shape[0]):
+        try:
+            out.append(sample_points(prob[i], n, temperature=temperature, generator=generator))
+        except ValueError as exc:
+            raise ValueError(f"frame {i}: {exc}") from exc
+    return torch.stack(out)  # (T, n, 2)
+
+
+def cross_frame_init(
+    frames: torch.Tensor,
+    n: int,
+    *,
+    saliency: SaliencyLike = None,
+    masks: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    temperature: float = 0.3,
+    step: float = 0.025,
+    use_xdog: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The paper's cross-frame initialisation (module docstring), before the warm-up.
+
+    Args:
+        frames: (T, 3, H, W) RGB in [0, 1].
+        n: number of strokes N.
+        saliency, masks, use_xdog: see :func:`stroke_probability`.
+        generator: a ``torch.Generator`` on ``frames``' device.
+        temperature: sampling softmax temperature.
+        step: random-walk step of :func:`random_walk_strokes`.
+    Returns:
+        ``(source_points, source_frames, points)``: (N, 4, 2) strokes in their source frames,
+        (N,) int64 source frame indices, and (T, N, 4, 2) the same strokes copied to every frame
+        (an independent tensor, ready to warm up).
+    """
+    require_positive_int("n", n)
+    frames = _check_frames(frames)
+    t, _, h, w = frames.shape
+    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog)
+    cand = _sample_all(prob, n, temperature, generator)  # (T, n, 2)
+    pick = torch.randperm(t * n, generator=generator, device=frames.device)[:n]
+    source_frames = torch.div(pick, n, rounding_mode="floor")
+    starts = cand.reshape(t * n, 2)[pick]
+    source_points = random_walk_strokes(starts, height=h, width=w, step=step, generator=generator)
+    points = source_points[None].expand(t, n, 4, 2).clone()
+    return source_points, source_frames, points
+
+
+def framewise_init(
+    frames: torch.Tensor,
+    n: int,
+    *,
+    saliency: SaliencyLike = None,
+    masks: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    temperature: float = 0.3,
+    step: float = 0.025,
+    use_xdog: bool = True,
+) -> torch.Tensor:
+    """Independent initialisation of every frame (the frame-wise baseline).
+
+    Arguments as :func:`cross_frame_init`. Returns (T, N, 4, 2): stroke n of frame t starts at
+    frame t's n-th sampled point; strokes of different frames are unrelated.
+    """
+    require_positive_int("n", n)
+    frames = _check_frames(frames)
+    t, _, h, w = frames.shape
+    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog)
+    cand = _sample_all(prob, n, temperature, generator)
+    strokes = random_walk_strokes(
+        cand.reshape(t * n, 2), height=h, width=w, step=step, generator=generator
+    )
+    return strokes.view(t, n, 4, 2)

@@ -1,0 +1,43 @@
+"""Sketch losses: one call convention (:class:`SketchLoss`), mixed with :class:`CombinedLoss`.
+
+- :class:`SemanticLoss` - CLIP feature distance between rendered sketches and target frames
+  (:meth:`SemanticLoss.reference` is the reference setting); :func:`semantic_loss` builds it from
+  CLIP weights, or falls back to :class:`EdgeStructureLoss` (no weights needed) with a warning.
+- :class:`EdgeStructureLoss` - multi-scale structure of sketch ink vs target edges.
+- :class:`ConsistencyLoss`, :class:`WarmupLoss` - atlas-space L1 between neighbouring frames /
+  to the sampled source strokes.
+- :mod:`vecsketch.losses.augment` - the differentiable perspective + crop augmentation.
+
+Every loss is called as ``loss(points=..., rendered=..., targets=..., frames=..., ...)`` or
+``loss(LossContext(...))`` and returns a scalar tensor (see :mod:`vecsketch.losses.base`).
+"""
+
+from vecsketch.losses.atlas import ConsistencyLoss, WarmupLoss, map_points
+from vecsketch.losses.augment import (
+    AugmentParams,
+    apply_augment,
+    draw_augment_params,
+    homography_from_points,
+)
+from vecsketch.losses.base import CombinedLoss, LossContext, SketchLoss
+from vecsketch.losses.semantic import SemanticLoss, clip_normalize, semantic_loss
+from vecsketch.losses.structure import EdgeStructureLoss, edge_map, ink_map
+
+__all__ = [
+    "LossContext",
+    "SketchLoss",
+    "CombinedLoss",
+    "SemanticLoss",
+    "semantic_loss",
+    "clip_normalize",
+    "EdgeStructureLoss",
+    "edge_map",
+    "ink_map",
+    "ConsistencyLoss",
+    "WarmupLoss",
+    "map_points",
+    "AugmentParams",
+    "draw_augment_params",
+    "apply_augment",
+    "homography_from_points",
+]

@@ -1,0 +1,166 @@
+"""The call convention every sketch loss follows, and a weighted sum of losses.
+
+A sketcher calls every loss the same way, with keyword arguments (or one :class:`LossContext`)::
+
+    value = loss(points=points, rendered=rendered, targets=targets, frames=frames, step=step)
+    value = loss(LossContext(points=points, rendered=rendered, ...))   # the same
+
+and gets a scalar tensor back. Each loss reads the fields it needs and ignores the others, so one
+context can be handed to all of them; ``loss.requires`` names the fields a loss cannot do without
+(a sketcher that sees no loss requiring ``"rendered"`` can skip rendering). A field a loss
+requires but that is missing raises ``ValueError`` naming it; an unknown keyword raises
+``TypeError`` (put free-form data in ``extras``).
+
+Fields (all optional):
+
+- ``points``: (T, N, 4, 2) float, every frame's control points, pixels, x right, y down.
+- ``rendered``: (B, 3, H, W) float in [0, 1], rendered sketch frames (white background).
+- ``targets``: (B, 3, H, W) float in [0, 1], the video frames ``rendered`` should resemble.
+- ``frames``: (B,) int64, the frame index (into ``points``' T) of each rendered/target image;
+  ``None`` means ``0 .. B-1``. Losses that cache per-frame data key the cache by it.
+- ``widths``: (T, N) float, stroke widths in pixels.
+- ``step``: int, the optimisation step (for schedules).
+- ``extras``: dict, anything else a custom loss wants.
+
+To write a loss, subclass :class:`SketchLoss`, set ``requires`` and implement
+``compute(self, ctx) -> Tensor``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from vecsketch._checks import describe
+
+__all__ = ["LossContext", "SketchLoss", "CombinedLoss"]
+
+
+@dataclass
+class LossContext:
+    """Everything a loss may look at in one optimisation step (see the module docstring).
+
+    Shapes: points (T, N, 4, 2); rendered and targets (B, 3, H, W) in [0, 1]; frames (B,) int64;
+    widths (T, N).
+    """
+
+    points: torch.Tensor | None = None
+    rendered: torch.Tensor | None = None
+    targets: torch.Tensor | None = None
+    frames: torch.Tensor | None = None
+    widths: torch.Tensor | None = None
+    step: int | None = None
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def replace(self, **changes: Any) -> LossContext:
+        """A copy with some fields replaced (the tensors are shared, not copied)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _build_context(context: LossContext | None, fields: Mapping[str, Any]) -> LossContext:
+    if context is not None and not isinstance(context, LossContext):
+        raise TypeError(
+            "a loss takes keyword arguments or one LossContext as its only positional argument, "
+            f"got {describe(context)}"
+        )
+    names = LossContext.field_names()
+    unknown = sorted(set(fields) - set(names))
+    if unknown:
+        raise TypeError(
+            f"unknown loss argument(s) {unknown}; the fields are {list(names)} "
+            "(pass anything else in extras={...})"
+        )
+    if context is None:
+        return LossContext(**fields)
+    return context.replace(**fields) if fields else context
+
+
+class SketchLoss(nn.Module):
+    """Base class of the sketch losses: ``loss(ctx)`` or ``loss(**fields)`` -> scalar tensor.
+
+    Subclasses set the class attribute ``requires`` (names of :class:`LossContext` fields that
+    must not be ``None``) and implement :meth:`compute`. Calling the module builds the context,
+    checks ``requires`` and calls ``compute``. The result is a 0-dim tensor on the inputs' device
+    (float64 when the inputs are float64).
+    """
+
+    requires: ClassVar[tuple[str, ...]] = ()
+
+    def forward(self, context: LossContext | None = None, /, **fields: Any) -> torch.Tensor:
+        ctx = _build_context(context, fields)
+        for name in self.requires:
+            if getattr(ctx, name) is None:
+                raise ValueError(
+                    f"{type(self).__name__} needs {name}=...; it was not given "
+                    f"(it requires {list(self.requires)})"
+                )
+        return self.compute(ctx)
+
+    def compute(self, ctx: LossContext) -> torch.Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError(f"{type(self).__name__} must implement compute(ctx)")
+
+
+class CombinedLoss(SketchLoss):
+    """Weighted sum of named losses: ``sum_k weight_k * loss_k(ctx)``.
+
+    Args:
+        losses: name -> :class:`SketchLoss` (ordered; the names label :attr:`breakdown`).
+        weights: name -> float; missing names weigh 1. A weight of 0 skips the loss entirely
+            (it is not computed, so it costs nothing).
+
+    After each call :attr:`breakdown` holds every term's unweighted value (floats, detached) for
+    logging. ``requires`` is the union of the terms' requirements.
+    """
+
+    def __init__(
+        self, losses: Mapping[str, SketchLoss], weights: Mapping[str, float] | None = None
+    ) -> None:
+        super().__init__()
+        if not isinstance(losses, Mapping) or not losses:
+            raise TypeError(
+                f"losses must be a non-empty mapping name -> SketchLoss, got {describe(losses)}"
+            )
+        for name, loss in losses.items():
+            if not isinstance(loss, SketchLoss):
+                raise TypeError(f"losses[{name!r}] must be a SketchLoss, got {describe(loss)}")
+        weights = dict(weights or {})
+        unknown = sorted(set(weights) - set(losses))
+        if unknown:
+            raise ValueError(f"weights names {unknown} that are not in losses {list(losses)}")
+        self.terms = nn.ModuleDict(dict(losses))
+        self.weights: dict[str, float] = {}
+        for name in losses:
+            w = weights.get(name, 1.0)
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w):
+                raise TypeError(f"weights[{name!r}] must be a finite number, got {describe(w)}")
+            self.weights[name] = float(w)
+        req: list[str] = []
+        for name, loss in losses.items():
+            if self.weights[name] != 0.0:
+                req += [r for r in loss.requires if r not in req]
+        self.requires = tuple(req)  # instance attribute shadows the class default
+        self.breakdown: dict[str, float] = {}
+
+    def compute(self, ctx: LossContext) -> torch.Tensor:
+        total: torch.Tensor | None = None
+        self.breakdown = {}
+        for name, loss in self.terms.items():
+            w = self.weights[name]
+            if w == 0.0:
+                continue
+            value = loss(ctx)
+            self.breakdown[name] = float(value.detach())
+            total = w * value if total is None else total + w * value
+        if total is None:
+            raise ValueError("every weight of this CombinedLoss is 0; nothing to compute")
+        return total

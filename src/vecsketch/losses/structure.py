@@ -1,0 +1,120 @@
+"""A semantic-loss fallback that needs no pretrained weights: multi-scale edge structure.
+
+This is not a semantic loss: it knows nothing of objects, only where the target's edges are. It
+exists so that the sketcher does something sensible (strokes drawn to image edges) when no CLIP
+weights are available. With ``s`` the sketch's ink and ``e`` the target's edge map::
+
+    s = 1 - luma(sketch)                                  (ink: 1 on black strokes, 0 on paper)
+    e = min(1, |grad(G_1 * luma(target))| / q99)          (q99: the 99th percentile of it)
+    s_0 = G_sigma0 * s,  s_{l+1} = pool2(G_1 * s_l)        (a Gaussian pyramid, likewise e_l)
+    L = mean_frames sum_l w_l * mean((s_l - e_l)^2) / (mean(e_l^2) + eps)
+
+Each level is normalised by the target's own energy there, so coarse levels (where both maps are
+faint) weigh as much as fine ones. The coarse levels are what let a stroke far from any edge
+feel it: at level l a stroke "sees" edges about ``sigma0 * 2^l`` pixels away, so with the
+default 5 levels gradients reach strokes from a few tens of pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from vecsketch._checks import require_float, require_positive_int, require_shape, require_tensor
+from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.filters import gaussian_blur, gradient_magnitude, luminance
+
+__all__ = ["EdgeStructureLoss", "edge_map", "ink_map"]
+
+
+def ink_map(rendered: torch.Tensor) -> torch.Tensor:
+    """Ink of a sketch on white paper: ``1 - luma``. (B, 3, H, W) -> (B, 1, H, W)."""
+    return 1.0 - luminance(rendered)
+
+
+def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99) -> torch.Tensor:
+    """Edge strength in [0, 1]: gradient magnitude of the blurred grey image, divided by its
+    ``quantile``-th value per image (so the strongest 1 % of edge pixels saturate at 1).
+
+    Args:
+        images: (B, 3, H, W) or (B, 1, H, W) in [0, 1].
+    Returns:
+        (B, 1, H, W).
+    """
+    g = gradient_magnitude(gaussian_blur(luminance(images), sigma))
+    q = torch.quantile(g.flatten(1), quantile, dim=1).clamp(min=1e-3)  # flat images: no edges
+    return (g / q.view(-1, 1, 1, 1)).clamp(max=1.0)
+
+
+class EdgeStructureLoss(SketchLoss):
+    """Multi-scale L2 between a sketch's ink and the target's edge map (no CLIP needed).
+
+    Call with ``rendered`` (B, 3, H, W) and ``targets`` (B, 3, H, W) in [0, 1]. Zero for a
+    sketch whose ink equals the target's edge map; differentiable w.r.t. ``rendered``.
+
+    Args:
+        levels: pyramid levels (each halves the resolution; stops early at 4 pixels).
+        level_weights: one weight per level (default all 1).
+        sigma0: blur of level 0, in pixels.
+        edge_sigma: pre-blur of the target before its gradient, in pixels.
+        eps: added to each level's normaliser (keeps edge-free targets finite).
+    """
+
+    requires = ("rendered", "targets")
+
+    def __init__(
+        self,
+        *,
+        levels: int = 5,
+        level_weights: Sequence[float] | None = None,
+        sigma0: float = 1.0,
+        edge_sigma: float = 1.0,
+        eps: float = 1e-4,
+    ) -> None:
+        super().__init__()
+        self.levels = require_positive_int("levels", levels)
+        if level_weights is None:
+            level_weights = [1.0] * self.levels
+        if len(level_weights) != self.levels or not all(
+            isinstance(w, (int, float)) and math.isfinite(w) and w >= 0 for w in level_weights
+        ):
+            raise ValueError(
+                f"level_weights must be {self.levels} finite numbers >= 0, got {level_weights!r}"
+            )
+        self.level_weights = [float(w) for w in level_weights]
+        for name, v in (("sigma0", sigma0), ("edge_sigma", edge_sigma), ("eps", eps)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        self.sigma0, self.edge_sigma, self.eps = float(sigma0), float(edge_sigma), float(eps)
+
+    def pyramid(self, maps: torch.Tensor) -> list[torch.Tensor]:
+        """(B, 1, H, W) -> list of blurred levels, level l at resolution H / 2^l."""
+        out = [gaussian_blur(maps, self.sigma0)]
+        while len(out) < self.levels and min(out[-1].shape[-2:]) >= 8:
+            out.append(F.avg_pool2d(gaussian_blur(out[-1], 1.0), 2))
+        return out
+
+    def compute(self, ctx: LossContext) -> torch.Tensor:
+        rendered = require_float("rendered", require_tensor("rendered", ctx.rendered))
+        targets = require_float("targets", require_tensor("targets", ctx.targets))
+        require_shape("rendered", rendered, (None, 3, None, None), "(B, 3, H, W)")
+        if targets.shape != rendered.shape:
+            raise ValueError(
+                f"targets must have the shape of rendered {tuple(rendered.shape)}, "
+                f"got {tuple(targets.shape)}"
+            )
+        with torch.no_grad():
+            tgt = self.pyramid(edge_map(targets.to(rendered.dtype), sigma=self.edge_sigma))
+        ink = self.pyramid(ink_map(rendered))
+        total = rendered.new_zeros(())
+        # The pyramid can stop early on small images: zip drops the unused weights.
+        for w, s, e in zip(self.level_weights, ink, tgt, strict=False):
+            if w == 0:
+                continue
+            err = (s - e).square().flatten(1).mean(1)
+            norm = e.square().flatten(1).mean(1) + self.eps
+            total = total + w * (err / norm).mean()
+        return total

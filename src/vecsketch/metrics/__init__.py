@@ -1,0 +1,70 @@
+"""Proxies for the quality of a sketch video (the paper only ran a user study).
+
+- temporal coherence: :func:`flicker` (ink change after motion compensation) and
+  :func:`stroke_jitter` (control points vs the motion of the object under them), against a
+  :class:`Motion` from ground-truth affines (:func:`motion_from_affine`), optical flow
+  (:func:`motion_from_flow`) or any point map (:func:`motion_from_callable`);
+- fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object) and
+  :func:`clip_similarity` (CLIP embeddings, when weights are available);
+- the "Canny edges per frame" baseline :func:`canny_sketch`;
+- :func:`evaluate` (every metric that applies, as floats) and :func:`format_table`.
+
+Definitions, what each rewards and misses: ``docs/metrics.md``.
+"""
+
+from vecsketch.metrics.baselines import canny_sketch
+from vecsketch.metrics.fidelity import (
+    DEFAULT_CANNY,
+    FidelityResult,
+    canny_edges,
+    chamfer_fidelity,
+    chamfer_from_masks,
+    clip_similarity,
+)
+from vecsketch.metrics.motion import (
+    Motion,
+    affine_point_map,
+    as_motion,
+    motion_from_affine,
+    motion_from_callable,
+    motion_from_flow,
+    warp,
+)
+from vecsketch.metrics.region import DEFAULT_DILATE, dilate_masks, ink
+from vecsketch.metrics.report import METRICS, default_motion, evaluate, format_table
+from vecsketch.metrics.temporal import (
+    DEFAULT_FLICKER_BLUR,
+    FlickerResult,
+    JitterResult,
+    flicker,
+    stroke_jitter,
+)
+
+__all__ = [
+    "DEFAULT_CANNY",
+    "DEFAULT_DILATE",
+    "DEFAULT_FLICKER_BLUR",
+    "METRICS",
+    "FidelityResult",
+    "FlickerResult",
+    "JitterResult",
+    "Motion",
+    "affine_point_map",
+    "as_motion",
+    "canny_edges",
+    "canny_sketch",
+    "chamfer_fidelity",
+    "chamfer_from_masks",
+    "clip_similarity",
+    "default_motion",
+    "dilate_masks",
+    "evaluate",
+    "flicker",
+    "format_table",
+    "ink",
+    "motion_from_affine",
+    "motion_from_callable",
+    "motion_from_flow",
+    "stroke_jitter",
+    "warp",
+]

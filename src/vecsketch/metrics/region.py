@@ -1,0 +1,131 @@
+"""Which pixels a metric looks at, and what counts as ink.
+
+Every metric of :mod:`vecsketch.metrics` judges the sketch of the *foreground object*: strokes are
+drawn on the object, and their ink spills a few pixels past its silhouette (stroke width plus the
+rasterizer's 2.15 px prefilter), so the regions are the foreground masks grown by a disc of
+``dilate`` pixels. Ink is ``1 - luma`` of the sketch frame, so white paper is 0 and black ink 1
+whatever the stroke colours.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from vecsketch._checks import describe, require_float, require_tensor
+
+#: Default mask dilation in pixels: a 2-3 px stroke centred on the outline reaches about
+#: 1.5 px + 1.1 px (prefilter) past it; 4 px also covers small mask errors of real clips.
+DEFAULT_DILATE = 4
+
+# Rec. 601 luma, as vecsketch.flow uses for its grey frames.
+_LUMA = (0.299, 0.587, 0.114)
+
+
+def require_dilate(name: str, value: object) -> int:
+    """A non-negative int number of pixels."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int number of pixels >= 0, got {describe(value)}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0 pixels, got {value}")
+    return value
+
+
+def check_frames(name: str, frames: object, *, min_frames: int = 1) -> torch.Tensor:
+    """Validate sketch/video frames: (T, 3, H, W) or (T, 1, H, W) float in [0, 1], finite."""
+    x = require_float(name, require_tensor(name, frames))
+    if x.dim() != 4 or x.shape[1] not in (1, 3) or x.shape[0] < min_frames:
+        raise ValueError(
+            f"{name} must have shape (T, 3, H, W) or (T, 1, H, W) with T >= {min_frames}, "
+            f"got {describe(x)}"
+        )
+    if x.numel():
+        lo, hi = (float(v) for v in x.detach().aminmax())
+        if not (lo == lo and hi == hi) or lo < -1e-3 or hi > 1 + 1e-3:  # NaN fails both
+            raise ValueError(
+                f"{name} must be images with values in [0, 1], got values in [{lo:.6g}, {hi:.6g}]"
+            )
+    return x
+
+
+def ink(frames: torch.Tensor) -> torch.Tensor:
+    """Ink of images: ``1 - luma``, clamped to [0, 1].
+
+    Args:
+        frames: (T, 3, H, W) RGB or (T, 1, H, W) grey, float in [0, 1].
+
+    Returns:
+        (T, 1, H, W), same dtype and device: 0 on white paper, 1 on black ink.
+    """
+    if frames.shape[1] == 1:
+        grey = frames
+    else:
+        w = torch.tensor(_LUMA, dtype=frames.dtype, device=frames.device).view(1, 3, 1, 1)
+        grey = (frames * w).sum(dim=1, keepdim=True)
+    return (1.0 - grey).clamp(0.0, 1.0)
+
+
+def disc(radius: int, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    """(2r+1, 2r+1) disc structuring element: offsets (dx, dy) with dx^2 + dy^2 <= r^2."""
+    r = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    d2 = r[:, None] ** 2 + r[None, :] ** 2
+    return (d2 <= radius * radius + 1e-9).to(dtype=dtype, device=device)
+
+
+def dilate_masks(masks: torch.Tensor, radius: int) -> torch.Tensor:
+    """Grow bool masks by a disc of ``radius`` pixels.
+
+    Args:
+        masks: (T, 1, H, W) bool.
+        radius: pixels, >= 0 (0 returns ``masks`` unchanged).
+
+    Returns:
+        (T, 1, H, W) bool on the device of ``masks``: pixels within ``radius`` of a mask pixel
+        (centre to centre, Euclidean).
+    """
+    require_tensor("masks", masks)
+    if masks.dtype != torch.bool or masks.dim() != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must be a (T, 1, H, W) bool tensor, got {describe(masks)}")
+    radius = require_dilate("radius", radius)
+    if radius == 0:
+        return masks
+    k = disc(radius, device=masks.device)[None, None]
+    # A convolution with the disc counts mask pixels under it; > 0.5 means at least one
+    # (float32 sums of 0/1 are exact at these sizes).
+    grown = F.conv2d(masks.float(), k, padding=radius)
+    return grown > 0.5
+
+
+def nearest_pixel(xy: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel (row, col) containing each point of ``xy`` (..., 2), and whether it is in the frame.
+
+    Pixel (i, j) covers x in [j, j+1), y in [i, i+1). Returns ``(flat index (...,) long, inside
+    (...,) bool)``; the index of a point outside the frame is clamped (use ``inside``).
+    """
+    col = torch.floor(xy[..., 0])
+    row = torch.floor(xy[..., 1])
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & torch.isfinite(xy).all(-1)
+    col = col.nan_to_num(0).clamp(0, width - 1).long()
+    row = row.nan_to_num(0).clamp(0, height - 1).long()
+    return row * width + col, inside
+
+
+def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of (B, C, H, W) images, ``sigma`` in pixels (0: unchanged).
+
+    The kernel is truncated at 3 sigma and renormalised; borders are replicated, so a constant
+    image stays constant. Same dtype and device.
+    """
+    if sigma <= 0:
+        return images
+    radius = max(1, int(math.ceil(3.0 * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    b, c, h, w = images.shape
+    y = images.reshape(b * c, 1, h, w)
+    y = F.conv2d(F.pad(y, (radius, radius, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
+    y = F.conv2d(F.pad(y, (0, 0, radius, radius), mode="replicate"), k.view(1, 1, -1, 1))
+    return y.reshape(b, c, h, w)

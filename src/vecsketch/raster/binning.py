@@ -1,0 +1,151 @@
+"""Tile binning: which pieces can touch which 8x8 pixel tiles, in compositing order.
+
+Each piece's bounding box, grown by its stroke's reach (half width + filter radius), selects the
+tiles it may touch; tiles whose centre is farther from the piece's chord than the reach plus the
+hull deviation plus the tile's half diagonal are dropped. The surviving (tile, piece) *entries*
+are sorted by (frame, tile, stroke index), so that the entries of one tile appear in the order the
+strokes are composited, and grouped into (tile, stroke) *pairs*: a pair is one stroke's layer
+inside one tile, and its *rank* is its depth among the tile's layers.
+
+Everything here is per entry or per pair, never per pixel: it is what the forward pass keeps for
+the backward pass.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from vecsketch.raster.pieces import Pieces
+
+TILE = 4
+
+
+@dataclass
+class Bins:
+    """The binning of one render call. Shapes: E entries, P pairs, A active tiles, K max depth.
+
+    entry_piece: (E,) piece of each entry; entry_pair: (E,) its pair.
+    pair_stroke: (P,) flattened stroke index of each pair; pair_tile: (P,) index into the active
+        tiles; pair_rank: (P,) depth of the pair within its tile (0 = composited first).
+    tile_batch, tile_y0, tile_x0: (A,) frame and pixel origin of each active tile.
+    rank_order: (P,) pairs sorted by rank; rank_offsets: (K + 1,) python ints delimiting each rank.
+    """
+
+    entry_piece: torch.Tensor
+    entry_pair: torch.Tensor
+    pair_stroke: torch.Tensor
+    pair_tile: torch.Tensor
+    pair_rank: torch.Tensor
+    tile_batch: torch.Tensor
+    tile_y0: torch.Tensor
+    tile_x0: torch.Tensor
+    rank_order: torch.Tensor
+    rank_offsets: list[int]
+
+    @property
+    def num_pairs(self) -> int:
+        return self.pair_stroke.shape[0]
+
+    @property
+    def num_tiles(self) -> int:
+        return self.tile_batch.shape[0]
+
+
+def chord_geometry(ctrl: torch.Tensor):
+    """Chord start (M, 2), chord vector (M, 2), its squared length (M,), and the hull's largest
+    distance from the chord segment (M,): every point of the piece lies within that distance."""
+    a = ctrl[:, 0]
+    e = ctrl[:, 3] - a
+    ee = (e * e).sum(-1)
+    safe = torch.where(ee > 0, ee, torch.ones_like(ee))
+    rel = ctrl[:, 1:3] - a[:, None]  # (M, 2, 2)
+    u = ((rel * e[:, None]).sum(-1) / safe[:, None]).clamp(0.0, 1.0)
+    off = rel - u[..., None] * e[:, None]
+    dev = off.norm(dim=-1).amax(-1)
+    return a, e, ee, dev
+
+
+def bin_pieces(
+    pieces: Pieces, reach: torch.Tensor, num_strokes: int, batch: int, height: int, width: int
+) -> Bins:
+    """Bin pieces into tiles. ``reach``: (S,) per flattened stroke; strokes are ``b * N + n``."""
+    device = pieces.ctrl.device
+    tx_count = (width + TILE - 1) // TILE
+    ty_count = (height + TILE - 1) // TILE
+    r = reach[pieces.stroke]
+    lo = pieces.ctrl.amin(1) - r[:, None]
+    hi = pieces.ctrl.amax(1) + r[:, None]
+    # pixel j is reachable iff its centre j + 0.5 lies in [lo, hi]
+    jx0 = torch.ceil(lo[:, 0] - 0.5).clamp(0, width - 1).long()
+    jx1 = torch.floor(hi[:, 0] - 0.5).clamp(-1, width - 1).long()
+    jy0 = torch.ceil(lo[:, 1] - 0.5).clamp(0, height - 1).long()
+    jy1 = torch.floor(hi[:, 1] - 0.5).clamp(-1, height - 1).long()
+    inside = (
+        (hi[:, 0] >= 0.5)
+        & (lo[:, 0] <= width - 0.5)
+        & (hi[:, 1] >= 0.5)
+        & (lo[:, 1] <= height - 0.5)
+    )
+    inside &= (jx1 >= jx0) & (jy1 >= jy0)
+    tx0, ty0 = jx0 // TILE, jy0 // TILE
+    nx = torch.where(inside, jx1 // TILE - tx0 + 1, torch.zeros_like(tx0))
+    ny = torch.where(inside, jy1 // TILE - ty0 + 1, torch.zeros_like(ty0))
+    count = nx * ny
+    piece = torch.repeat_interleave(torch.arange(len(pieces), device=device), count)
+    k = torch.arange(piece.shape[0], device=device) - torch.repeat_interleave(
+        torch.cumsum(count, 0) - count, count
+    )
+    nxp = nx[piece]
+    tx = tx0[piece] + k % nxp
+    ty = ty0[piece] + k // nxp
+    # drop tiles the piece cannot reach: distance from the tile centre to the chord is too large
+    a, e, ee, dev = chord_geometry(pieces.ctrl)
+    c = torch.stack(((tx.to(a.dtype) + 0.5) * TILE, (ty.to(a.dtype) + 0.5) * TILE), -1)
+    ap, ep = a[piece], e[piece]
+    eep = ee[piece]
+    u = (((c - ap) * ep).sum(-1) / torch.where(eep > 0, eep, torch.ones_like(eep))).clamp(0, 1)
+    dist = (c - ap - u[:, None] * ep).norm(dim=-1)
+    keep = dist <= r[piece] + dev[piece] + (TILE - 1) * math.sqrt(0.5) + 1e-3
+    piece, tx, ty = piece[keep], tx[keep], ty[keep]
+
+    stroke = pieces.stroke[piece]
+    b = stroke // num_strokes
+    n = stroke % num_strokes
+    tile_id = (b * ty_count + ty) * tx_count + tx
+    key = tile_id * num_strokes + n
+    key, order = torch.sort(key)
+    piece = piece[order]
+    pair_key, entry_pair = torch.unique_consecutive(key, return_inverse=True)
+    pair_tile_id = pair_key // num_strokes
+    pair_b = pair_tile_id // (ty_count * tx_count)
+    pair_stroke = pair_b * num_strokes + pair_key % num_strokes
+    tile_ids, pair_tile, tile_counts = torch.unique_consecutive(
+        pair_tile_id, return_inverse=True, return_counts=True
+    )
+    starts = torch.cumsum(tile_counts, 0) - tile_counts
+    pair_rank = torch.arange(pair_key.shape[0], device=device) - torch.repeat_interleave(
+        starts, tile_counts
+    )
+    tile_b = tile_ids // (ty_count * tx_count)
+    rem = tile_ids % (ty_count * tx_count)
+    tile_y0 = (rem // tx_count) * TILE
+    tile_x0 = (rem % tx_count) * TILE
+    rank_order = torch.sort(pair_rank, stable=True).indices
+    depth = int(tile_counts.max()) if tile_counts.numel() else 0
+    rank_counts = torch.bincount(pair_rank, minlength=depth)
+    offsets = [0] + torch.cumsum(rank_counts, 0).tolist()
+    return Bins(
+        entry_piece=piece,
+        entry_pair=entry_pair,
+        pair_stroke=pair_stroke,
+        pair_tile=pair_tile,
+        pair_rank=pair_rank,
+        tile_batch=tile_b,
+        tile_y0=tile_y0,
+        tile_x0=tile_x0,
+        rank_order=rank_order,
+        rank_offsets=offsets,
+    )

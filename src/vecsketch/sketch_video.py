@@ -1,0 +1,186 @@
+"""``SketchVideo``: the result of sketching a clip — strokes per frame, renderable and lossless on disk."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vecsketch._checks import require_float, require_positive_int, require_tensor
+from vecsketch.raster import render_strokes
+
+__all__ = ["SketchVideo"]
+
+_FORMAT = "vecsketch.SketchVideo"
+_VERSION = 1
+
+
+@dataclass
+class SketchVideo:
+    """A sketch video: N cubic strokes per frame, the same index being the same stroke in every frame.
+
+    Attributes:
+        points: (T, N, 4, 2) float control points in pixels (x right, y down).
+        widths: (T, N) float stroke widths in pixels (per frame: the width rule scales them).
+        colors: (N, 4) float straight RGBA in [0, 1], one colour per stroke.
+        height, width: canvas size in pixels.
+        fps: frames per second for playback.
+        meta: free-form JSON-serialisable information (config, losses, source clip).
+
+    Example:
+        >>> import torch
+        >>> from vecsketch import SketchVideo
+        >>> pts = torch.tensor([[[[4.0, 4.0], [8.0, 2.0], [12.0, 14.0], [16.0, 8.0]]]]).repeat(3, 1, 1, 1)
+        >>> video = SketchVideo(pts, torch.full((3, 1), 2.0), torch.tensor([[0.0, 0, 0, 1]]), 20, 20, 12.0)
+        >>> video.render().shape
+        torch.Size([3, 3, 20, 20])
+    """
+
+    points: torch.Tensor
+    widths: torch.Tensor
+    colors: torch.Tensor
+    height: int
+    width: int
+    fps: float = 24.0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        require_tensor("points", self.points)
+        require_float("points", self.points)
+        if self.points.dim() != 4 or self.points.shape[-2:] != (4, 2):
+            raise ValueError(f"points must have shape (T, N, 4, 2), got {tuple(self.points.shape)}")
+        T, N = self.points.shape[:2]
+        if isinstance(self.widths, (int, float)):
+            self.widths = torch.full((T, N), float(self.widths), dtype=self.points.dtype)
+        require_tensor("widths", self.widths)
+        if tuple(self.widths.shape) != (T, N):
+            raise ValueError(f"widths must have shape ({T}, {N}), got {tuple(self.widths.shape)}")
+        require_tensor("colors", self.colors)
+        if tuple(self.colors.shape) != (N, 4):
+            raise ValueError(f"colors must have shape ({N}, 4), got {tuple(self.colors.shape)}")
+        self.height = require_positive_int("height", self.height)
+        self.width = require_positive_int("width", self.width)
+        if not (float(self.fps) > 0):
+            raise ValueError(f"fps must be > 0, got {self.fps}")
+        self.fps = float(self.fps)
+
+    # ---------------------------------------------------------------- basics
+
+    @property
+    def num_frames(self) -> int:
+        return self.points.shape[0]
+
+    @property
+    def num_strokes(self) -> int:
+        return self.points.shape[1]
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def detach(self) -> SketchVideo:
+        """A copy holding detached CPU tensors."""
+        return SketchVideo(self.points.detach().cpu().clone(), self.widths.detach().cpu().clone(),
+                           self.colors.detach().cpu().clone(), self.height, self.width, self.fps,
+                           dict(self.meta))  # fmt: skip
+
+    def frame(self, t: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(points (N, 4, 2), widths (N,), colors (N, 4))`` of frame ``t``."""
+        if not -self.num_frames <= t < self.num_frames:
+            raise IndexError(f"frame {t} out of range for {self.num_frames} frames")
+        return self.points[t], self.widths[t], self.colors
+
+    def render(
+        self,
+        frames: torch.Tensor | list[int] | None = None,
+        *,
+        background: float | torch.Tensor = 1.0,
+        scale: float = 1.0,
+        batch: int = 64,
+    ) -> torch.Tensor:
+        """Render frames with :func:`vecsketch.render_strokes`.
+
+        Args:
+            frames: frame indices (default all).
+            background: as in ``render_strokes``; a (T, 3, H, W) tensor gives one per frame
+                (indexed like ``frames``).
+            scale: render at ``scale`` times the canvas size (vector: no resampling).
+            batch: frames per rasterizer call (bounds memory).
+        Returns:
+            (F, 3, H', W') images in [0, 1].
+        """
+        idx = list(range(self.num_frames)) if frames is None else [int(f) for f in frames]
+        H, W = max(1, round(self.height * scale)), max(1, round(self.width * scale))
+        pts = self.points.detach() * scale
+        ws = self.widths.detach() * scale
+        cols = self.colors.detach().to(pts.dtype)
+        out = []
+        for i in range(0, len(idx), batch):
+            sel = idx[i : i + batch]
+            bg = background
+            if isinstance(background, torch.Tensor) and background.dim() == 4:
+                bg = background[i : i + len(sel)]
+            out.append(render_strokes(pts[sel], ws[sel], cols.expand(len(sel), -1, -1),
+                                      height=H, width=W, background=bg))  # fmt: skip
+        return torch.cat(out) if out else torch.empty(0, 3, H, W, dtype=pts.dtype)
+
+    # ---------------------------------------------------------------- files
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save losslessly: ``.npz`` (binary arrays) or ``.json`` (exact float repr)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        header = dict(format=_FORMAT, version=_VERSION, height=self.height, width=self.width,
+                      fps=self.fps, meta=self.meta, dtype=str(self.points.dtype).split(".")[-1])  # fmt: skip
+        tmp = path.with_name(path.name + ".tmp")
+        if path.suffix == ".npz":
+            with open(tmp, "wb") as f:
+                np.savez(f, points=self.points.detach().cpu().numpy(),
+                         widths=self.widths.detach().cpu().numpy(),
+                         colors=self.colors.detach().cpu().numpy(),
+                         header=np.array(json.dumps(header)))  # fmt: skip
+        elif path.suffix == ".json":
+            doc = dict(header, points=self.points.detach().cpu().double().tolist(),
+                       widths=self.widths.detach().cpu().double().tolist(),
+                       colors=self.colors.detach().cpu().double().tolist())  # fmt: skip
+            tmp.write_text(json.dumps(doc))  # Python's float repr round-trips exactly
+        else:
+            raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> SketchVideo:
+        """Load a file written by :meth:`save` (no code is executed: plain arrays / JSON)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"sketch video file not found: {path}")
+        try:
+            if path.suffix == ".npz":
+                with np.load(path, allow_pickle=False) as z:
+                    header = json.loads(str(z["header"]))
+                    arrays = {
+                        k: torch.from_numpy(z[k].copy()) for k in ("points", "widths", "colors")
+                    }
+            elif path.suffix == ".json":
+                doc = json.loads(path.read_text())
+                header = doc
+                dtype = getattr(torch, doc.get("dtype", "float32"))
+                arrays = {
+                    k: torch.tensor(doc[k], dtype=torch.float64).to(dtype)
+                    for k in ("points", "widths", "colors")
+                }
+            else:
+                raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
+        except (KeyError, ValueError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a vecsketch sketch video ({exc})") from exc
+        if header.get("format") != _FORMAT:
+            raise ValueError(
+                f"{path}: not a vecsketch sketch video (format {header.get('format')!r})"
+            )
+        return cls(arrays["points"], arrays["widths"], arrays["colors"], int(header["height"]),
+                   int(header["width"]), float(header["fps"]), header.get("meta", {}))  # fmt: skip

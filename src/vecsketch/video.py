@@ -1,0 +1,427 @@
+"""Video input: a clip of RGB frames with optional foreground masks.
+
+:func:`load_clip` reads a folder of frames (jpg/png/..., sorted by file name) or a video file
+(anything OpenCV decodes: mp4, avi, mov, ...), optionally with a folder of masks, and applies the
+preprocessing of Sketch Video Synthesis: the first ``max_frames`` frames, a square crop around the
+union of the masks with a white background outside the mask (``crop="mask"``) and a resize.
+
+A :class:`Clip` is a plain dataclass of tensors; :func:`vecsketch.data.synthetic_clip` returns one
+too, with ground-truth motion attached. Conventions: frames ``(T, 3, H, W)`` float in [0, 1],
+masks ``(T, 1, H, W)`` bool, pixel (i, j) has its centre at (x, y) = (j + 0.5, i + 0.5).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+DEFAULT_FPS = 24.0
+
+
+@dataclass
+class Clip:
+    """A short video held in memory.
+
+    - ``frames``: (T, 3, H, W) float32/float64 RGB in [0, 1].
+    - ``masks``: (T, 1, H, W) bool foreground masks, or None.
+    - ``fps``: frames per second (used when writing videos).
+    - ``source``: where the clip came from (a path, or ``"synthetic(...)"``).
+    - ``foreground_affine``: (T, 2, 3) float64 or None. Ground truth for synthetic clips: the map
+      from the object's own coordinates to pixel coordinates of frame t, so a foreground point at
+      pixel x in frame t is at ``A_t' A_t^-1 x`` in frame t'.
+    - ``background_affine``: (T, 2, 3) float64 or None, the same for the background (camera).
+    """
+
+    frames: torch.Tensor
+    masks: torch.Tensor | None = None
+    fps: float = DEFAULT_FPS
+    source: str = ""
+    foreground_affine: torch.Tensor | None = None
+    background_affine: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        frames = require_float("frames", require_tensor("frames", self.frames))
+        if frames.dim() != 4 or frames.shape[1] != 3 or frames.shape[0] < 1:
+            raise ValueError(
+                f"frames must have shape (T, 3, H, W) with T >= 1, got {describe(frames)}"
+            )
+        t, _, h, w = frames.shape
+        if self.masks is not None:
+            masks = require_tensor("masks", self.masks)
+            if masks.dtype != torch.bool:
+                raise TypeError(f"masks must be a bool tensor, got dtype {masks.dtype}")
+            if tuple(masks.shape) != (t, 1, h, w):
+                raise ValueError(f"masks must have shape {(t, 1, h, w)}, got {tuple(masks.shape)}")
+            if masks.device != frames.device:
+                raise ValueError(f"masks are on {masks.device} but frames on {frames.device}")
+        for name in ("foreground_affine", "background_affine"):
+            a = getattr(self, name)
+            if a is not None:
+                require_tensor(name, a)
+                if tuple(a.shape) != (t, 2, 3):
+                    raise ValueError(f"{name} must have shape {(t, 2, 3)}, got {tuple(a.shape)}")
+        if not (isinstance(self.fps, (int, float)) and self.fps > 0):
+            raise ValueError(f"fps must be a positive number, got {self.fps!r}")
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.frames.shape[2])
+
+    @property
+    def width(self) -> int:
+        return int(self.frames.shape[3])
+
+    @property
+    def has_masks(self) -> bool:
+        return self.masks is not None
+
+    def subclip(self, start: int = 0, stop: int | None = None) -> Clip:
+        """Frames ``start:stop`` (ground truth sliced along)."""
+        sl = slice(start, stop)
+
+        def cut(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x[sl]
+
+        if len(self.frames[sl]) == 0:
+            raise ValueError(f"subclip({start}, {stop}) of a {len(self)}-frame clip is empty")
+        return replace(
+            self,
+            frames=self.frames[sl],
+            masks=cut(self.masks),
+            foreground_affine=cut(self.foreground_affine),
+            background_affine=cut(self.background_affine),
+        )
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def _list_images(folder: Path, what: str) -> list[Path]:
+    if not folder.exists():
+        raise FileNotFoundError(f"{what} folder not found: {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{what} must be a folder of images, got a file: {folder}")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+    if not files:
+        raise ValueError(f"no {what} found in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)})")
+    return files
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"cannot read image {path}: {exc}") from exc
+
+
+def _read_mask(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            arr = np.asarray(im)
+            mode = im.mode
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"cannot read mask {path}: {exc}") from exc
+    if arr.dtype != np.uint8 and mode not in ("1", "P"):
+        raise ValueError(f"mask {path} must be an 8-bit image, got mode {mode} dtype {arr.dtype}")
+    if mode == "P":  # palette masks (DAVIS style): index 0 = background
+        arr = (arr > 0).astype(np.uint8) * 255
+    if arr.dtype == bool:
+        arr = arr.astype(np.uint8) * 255
+    if arr.ndim == 3:  # RGB(A) masks: any bright colour channel counts (alpha is ignored)
+        arr = arr[..., :3].max(axis=2)
+    return arr > 127
+
+
+def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
+    """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
+    cv2 = _cv2()
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"cannot open video {path} (OpenCV could not decode it)")
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS
+    frames: list[np.ndarray] = []
+    count = 0
+    try:
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            count += 1
+            if max_frames is None or len(frames) < max_frames:
+                frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    finally:
+        cap.release()
+    if not frames:
+        raise ValueError(f"video {path} has no decodable frames")
+    return frames, fps, count
+
+
+def _cv2():
+    try:
+        import cv2
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise ImportError(
+            "reading videos and resizing frames needs OpenCV: pip install opencv-python-headless"
+        ) from exc
+    return cv2
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def mask_square(masks: np.ndarray) -> tuple[int, int, int]:
+    """Square around the union of ``masks`` (T, H, W) bool: (top, left, side) in pixels.
+
+    The side is the longer side of the union's bounding box and the square is centred on the box
+    (rounded down to whole pixels), so it can extend past the frame; :func:`crop_pad` fills that
+    part with white.
+    """
+    union = masks.any(axis=0)
+    if not union.any():
+        raise ValueError("crop='mask' needs at least one foreground pixel, but every mask is empty")
+    rows = np.flatnonzero(union.any(axis=1))
+    cols = np.flatnonzero(union.any(axis=0))
+    y0, y1 = int(rows[0]), int(rows[-1]) + 1
+    x0, x1 = int(cols[0]), int(cols[-1]) + 1
+    side = max(y1 - y0, x1 - x0)
+    top = y0 - (side - (y1 - y0)) // 2
+    left = x0 - (side - (x1 - x0)) // 2
+    return top, left, side
+
+
+def crop_pad(image: np.ndarray, top: int, left: int, height: int, width: int, fill) -> np.ndarray:
+    """``image[top:top+height, left:left+width]``, padded with ``fill`` outside the image."""
+    h, w = image.shape[:2]
+    out = np.empty((height, width) + image.shape[2:], dtype=image.dtype)
+    out[...] = fill
+    y0, y1 = max(top, 0), min(top + height, h)
+    x0, x1 = max(left, 0), min(left + width, w)
+    if y0 < y1 and x0 < x1:
+        out[y0 - top : y1 - top, x0 - left : x1 - left] = image[y0:y1, x0:x1]
+    return out
+
+
+def _target_size(size: int | Sequence[int] | None, h: int, w: int) -> tuple[int, int]:
+    if size is None:
+        return h, w
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        long_side = require_positive_int("size", int(size))
+        if h >= w:
+            return long_side, max(1, round(w * long_side / h))
+        return max(1, round(h * long_side / w)), long_side
+    if isinstance(size, Sequence) and len(size) == 2:
+        return (
+            require_positive_int("size[0] (height)", size[0]),
+            require_positive_int("size[1] (width)", size[1]),
+        )
+    raise TypeError(
+        f"size must be None, an int (long side) or (height, width), got {describe(size)}"
+    )
+
+
+def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    cv2 = _cv2()
+    h, w = image.shape[:2]
+    if (h, w) == hw:
+        return image
+    # Area averaging when shrinking (anti-aliased), bilinear when enlarging.
+    interp = cv2.INTER_AREA if hw[0] <= h and hw[1] <= w else cv2.INTER_LINEAR
+    return cv2.resize(image, (hw[1], hw[0]), interpolation=interp)
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def load_clip(
+    source: str | os.PathLike,
+    masks: str | os.PathLike | None = None,
+    *,
+    max_frames: int | None = None,
+    size: int | tuple[int, int] | None = None,
+    crop: str | tuple[int, int, int, int] | None = None,
+    fps: float | None = None,
+) -> Clip:
+    """Read a clip from a folder of frames or a video file.
+
+    Args:
+        source: a folder of frames (``.jpg .jpeg .png .bmp .tif .tiff .webp``, sorted by file
+            name) or a video file OpenCV can decode (mp4, avi, mov, ...).
+        masks: optional folder of foreground masks, one per frame of ``source`` (same count, same
+            size, 8-bit; > 127 is foreground; palette PNGs: index > 0 is foreground).
+        max_frames: keep only the first ``max_frames`` frames (the paper uses 50).
+        size: resize to this size at the end: an int is the long side (aspect kept), a pair is
+            (height, width).
+        crop: None; ``"mask"`` for the paper's preprocessing: a square around the union of the
+            (kept) masks, centred on their bounding box, whose side is the box's longer side, and
+            white (1, 1, 1) everywhere outside the mask. Where the square extends past the frame it
+            is padded with white (and background mask). Or (top, left, height, width) in pixels
+            for a fixed crop (padded with black where it leaves the frame).
+        fps: frames per second to record; default: the video's own, 24 for folders.
+
+    Returns:
+        a :class:`Clip`: frames (T, 3, H', W') float32 in [0, 1], masks (T, 1, H', W') bool or None.
+        Masks are resized by area averaging and thresholded at 0.5.
+
+    Raises:
+        FileNotFoundError: ``source`` or ``masks`` does not exist.
+        ValueError: no frames, unreadable file, frames of different sizes, mask count or size not
+            matching the frames, ``crop="mask"`` without masks (each message names the file).
+    """
+    src = Path(source)
+    if max_frames is not None:
+        max_frames = require_positive_int("max_frames", max_frames)
+    if not src.exists():
+        raise FileNotFoundError(f"clip source not found: {src}")
+
+    if src.is_dir():
+        files = _list_images(src, "frames")
+        total = len(files)
+        files = files[:max_frames] if max_frames else files
+        images = [_read_rgb(p) for p in files]
+        names = [str(p) for p in files]
+        clip_fps = DEFAULT_FPS
+    else:
+        images, clip_fps, total = _read_video(src, max_frames)
+        names = [f"{src} (frame {i})" for i in range(len(images))]
+    h, w = images[0].shape[:2]
+    for name, im in zip(names, images, strict=True):
+        if im.shape[:2] != (h, w):
+            raise ValueError(
+                f"frames must all have the same size: {names[0]} is {w}x{h} but {name} is "
+                f"{im.shape[1]}x{im.shape[0]}"
+            )
+
+    mask_arrays: list[np.ndarray] | None = None
+    if masks is not None:
+        mask_files = _list_images(Path(masks), "masks")
+        if len(mask_files) != total:
+            raise ValueError(
+                f"mask count does not match frame count: {len(mask_files)} masks in {masks} but "
+                f"{total} frames in {src}"
+            )
+        mask_files = mask_files[: len(images)]
+        mask_arrays = []
+        for p in mask_files:
+            m = _read_mask(p)
+            if m.shape != (h, w):
+                raise ValueError(
+                    f"mask {p} is {m.shape[1]}x{m.shape[0]} but the frames are {w}x{h}"
+                )
+            mask_arrays.append(m)
+
+    if crop is not None:
+        if isinstance(crop, str):
+            if crop != "mask":
+                raise ValueError(
+                    f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
+                )
+            if mask_arrays is None:
+                raise ValueError("crop='mask' needs masks (pass the masks folder)")
+            top, left, side = mask_square(np.stack(mask_arrays))
+            white = np.uint8(255)
+            cropped = []
+            for im, m in zip(images, mask_arrays, strict=True):
+                im = np.where(m[..., None], im, white)  # background white outside the mask
+                cropped.append(crop_pad(im, top, left, side, side, white))
+            images = cropped
+            mask_arrays = [crop_pad(m, top, left, side, side, False) for m in mask_arrays]
+        else:
+            if not (isinstance(crop, Sequence) and len(crop) == 4):
+                raise ValueError(
+                    f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
+                )
+            top, left = int(crop[0]), int(crop[1])
+            ch = require_positive_int("crop height", crop[2])
+            cw = require_positive_int("crop width", crop[3])
+            images = [crop_pad(im, top, left, ch, cw, np.uint8(0)) for im in images]
+            if mask_arrays is not None:
+                mask_arrays = [crop_pad(m, top, left, ch, cw, False) for m in mask_arrays]
+
+    h, w = images[0].shape[:2]
+    hw = _target_size(size, h, w)
+    frames = np.stack([_resize(im, hw) for im in images]).astype(np.float32) / 255.0
+    frames_t = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+    masks_t = None
+    if mask_arrays is not None:
+        ms = np.stack([_resize(m.astype(np.float32), hw) for m in mask_arrays]) >= 0.5
+        masks_t = torch.from_numpy(ms)[:, None].contiguous()
+    return Clip(
+        frames=frames_t,
+        masks=masks_t,
+        fps=float(fps) if fps is not None else clip_fps,
+        source=str(src),
+    )
+
+
+def to_uint8(images: torch.Tensor) -> np.ndarray:
+    """(T, C, H, W) or (C, H, W) float in [0, 1] -> (T, H, W, C) / (H, W, C) uint8 (rounded)."""
+    x = images.detach().to("cpu", torch.float64).clamp(0, 1)
+    x = (x * 255.0 + 0.5).floor().to(torch.uint8)
+    return x.movedim(-3, -1).numpy()
+
+
+def write_video(path: str | os.PathLike, frames: torch.Tensor, fps: float = DEFAULT_FPS) -> Path:
+    """Write frames (T, 3, H, W) or (T, 1, H, W) float in [0, 1] as a video (mp4v codec for .mp4).
+
+    Returns the path. Raises ``ValueError`` when OpenCV cannot open a writer for it.
+    """
+    cv2 = _cv2()
+    require_tensor("frames", frames)
+    if frames.dim() != 4 or frames.shape[1] not in (1, 3):
+        raise ValueError(
+            f"frames must have shape (T, 3, H, W) or (T, 1, H, W), got {describe(frames)}"
+        )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arr = to_uint8(frames)
+    if arr.shape[-1] == 1:
+        arr = np.repeat(arr, 3, axis=-1)
+    h, w = arr.shape[1:3]
+    fourcc = cv2.VideoWriter_fourcc(
+        *("mp4v" if path.suffix.lower() in (".mp4", ".m4v", ".mov") else "MJPG")
+    )
+    writer = cv2.VideoWriter(str(path), fourcc, float(fps), (w, h))
+    if not writer.isOpened():
+        raise ValueError(f"cannot open a video writer for {path}")
+    try:
+        for im in arr:
+            writer.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    return path
+
+
+def write_image(path: str | os.PathLike, image: torch.Tensor) -> Path:
+    """Write one image (3, H, W) or (1, H, W) float in [0, 1] as PNG (or any PIL format)."""
+    from PIL import Image
+
+    require_tensor("image", image)
+    if image.dim() != 3 or image.shape[0] not in (1, 3, 4):
+        raise ValueError(
+            f"image must have shape (C, H, W) with C in (1, 3, 4), got {describe(image)}"
+        )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arr = to_uint8(image)
+    Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr).save(path)
+    return path
