@@ -18,7 +18,8 @@ chamfer within 20 % of it.
 Step cost: time and peak memory of one optimisation step for 49 frames x 64 strokes at 224x224
 (the reference code's setting), split into render, semantic loss, atlas (consistency) and
 backward, for our CPU default (edge loss, 4 frames per step) and for the reference setting
-(RN101, plain + 4 augmented views, 22 frames per step; random weights: the cost is the same).
+(RN101, plain + 4 augmented views; random weights: the cost is the same), measured at 2 frames
+per step and extrapolated to the reference's 22 (at 22 it needs ~19 GB; see docs/method.md).
 """
 
 from __future__ import annotations
@@ -130,8 +131,10 @@ def step_cost(args) -> list[dict]:
     setups = [("cpu default (edge loss, 4 frames/step)", None, dict(frames_per_step=4))]
     if not args.quick:
         tower = create_visual("RN101")
-        setups.append(("reference (RN101, 5 views, 22 frames/step)", SemanticLoss.reference(tower),
-                       dict(frames_per_step=22)))  # fmt: skip
+        # 22 frames x 5 views of RN101 need ~19 GB of autograd graph (docs/method.md): measure
+        # 2 frames a step and extrapolate the per-frame terms linearly to the reference's 22.
+        setups.append(("reference (RN101, 5 views), 2 frames/step", SemanticLoss.reference(tower),
+                       dict(frames_per_step=2)))  # fmt: skip
     out = []
     for label, semantic, kw in setups:
         cfg = SketchConfig(num_strokes=64, steps=2, warmup_steps=0, progress=False, **kw)
@@ -148,10 +151,18 @@ def step_cost(args) -> list[dict]:
             fit_s=wall,
             **{f"{k}_s": v for k, v in st.items()},
         )
+        if kw["frames_per_step"] == 2:
+            per_frame = (st["render"] + st["semantic"] + st["backward"]) / 2
+            row["extrapolated_22_frames_step_s"] = (
+                22 * per_frame + st["consistency"] + st["optimizer"]
+            )
         out.append(row)
         print(f"{label:<45} step {row['step_s']:.3f} s (render {st['render']:.3f}, semantic {st['semantic']:.3f}, "
               f"atlas/consistency {st['consistency']:.3f}, backward {st['backward']:.3f}), "
               f"peak {mem.mb:.0f} MB", flush=True)  # fmt: skip
+        if "extrapolated_22_frames_step_s" in row:
+            print(f"{'':<45} extrapolated to 22 frames/step: {row['extrapolated_22_frames_step_s']:.1f} s",
+                  flush=True)  # fmt: skip
     return out
 
 

@@ -363,6 +363,7 @@ def _run(cfg, clip, out: Path, args, t0: float, atlas_path=None) -> int:
         paths["atlas outputs"] = out / "atlas"
     video, background = _apply(video, args, clip) if hasattr(args, "recolor") else (video, None)
     paths.update(_export(video, out, clip, background, getattr(args, "quiet", False)))
+    paths.pop("sketch", None)  # export_all wrote sketch.npz again (with the applications)
     _print_outputs(paths, out)
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -485,8 +485,8 @@ def semantic_loss(
     if clip_weights is None:
         warnings.warn(
             "no CLIP weights given or found: using EdgeStructureLoss (edge structure, not CLIP "
-            f"semantics); pass clip_weights='path/to/{name.replace('/', '-')}.pt' to "
-            "semantic_loss or set VECSKETCH_CLIP_WEIGHTS to use CLIP",
+            f"semantics); to use CLIP give clip_weights='path/to/{name.replace('/', '-')}.pt' "
+            "(SketchConfig, semantic_loss) or --clip-weights (CLI), or set VECSKETCH_CLIP_WEIGHTS",
             UserWarning,
             stacklevel=2,
         )
