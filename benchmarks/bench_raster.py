@@ -13,8 +13,9 @@ and prints the speed ratio, and compares forward+backward with DiffVG's CPU timi
 this kind of machine (2 cores; quoted in the issue, DiffVG itself needs a C++ build).
 
 Each thread setting runs in its own process, because OpenMP's wait policy is read once at start.
-Peak memory is the process's resident-set growth during the call, sampled every 0.5 ms (CPU), or
-``torch.cuda.max_memory_allocated`` (CUDA).
+Peak memory is the process's resident-set growth during the call, sampled every 0.5 ms (CPU), in a
+separate process with a fixed malloc mmap threshold (so RSS tracks live memory; timing runs
+without it), or ``torch.cuda.max_memory_allocated`` (CUDA).
 """
 
 from __future__ import annotations
@@ -144,10 +145,14 @@ def worker(args):
             out = renderer(p, 1.5, height=H, width=W)
             out.sum().backward()
 
+        if args.phase == "memory":
+            fwd_bwd()  # warm: one-time tables and allocator growth are not the call's memory
+            print(json.dumps(dict(r, peak_mb=peak_memory(torch, fwd_bwd, device))), flush=True)
+            continue
         reps = args.repeats
         f_med, f_min = time_call(torch, fwd, reps, device)
         fb_med, fb_min = time_call(torch, fwd_bwd, reps, device)
-        mem = peak_memory(torch, fwd_bwd, device)
+        mem = float("nan")  # filled in from the memory phase
         inputs_mb = pts.numel() * 4 / 2**20
         row = dict(r, fwd_ms=f_med, fwd_min_ms=f_min, fwd_bwd_ms=fb_med, fwd_bwd_min_ms=fb_min,
                    peak_mb=mem, image_mb=r["frames"] * 3 * H * W * 4 / 2**20, inputs_mb=inputs_mb)  # fmt: skip
@@ -211,6 +216,7 @@ def main():
                     help="run the dense reference where frames*strokes*H*W is at most this")  # fmt: skip
     ap.add_argument("--only", nargs="*", help="row keys like 64x224longf1")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--phase", choices=["time", "memory"], default="time", help=argparse.SUPPRESS)
     ap.add_argument("--num-threads", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.quick:
@@ -228,8 +234,6 @@ def main():
             OMP_WAIT_POLICY=policy,
             PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""),
         )
-        # fixed mmap threshold: large buffers are mapped and unmapped, so RSS tracks live memory
-        env.setdefault("MALLOC_MMAP_THRESHOLD_", "131072")
         cmd = [sys.executable, __file__, "--worker", "--num-threads", str(threads), "--device", args.device,
                "--repeats", str(args.repeats), "--reference-limit", str(args.reference_limit)]  # fmt: skip
         if args.no_reference:
@@ -238,11 +242,28 @@ def main():
             cmd += ["--only", *args.only]
         label = f"{threads} thread{'s' if threads > 1 else ''}, OMP_WAIT_POLICY={policy}"
         print(f"== {label}", flush=True)
+        # Timing with the default allocator; peak memory in a second process with a fixed mmap
+        # threshold (large buffers are mapped and unmapped, so RSS tracks live memory), which
+        # would itself slow the timed calls by up to 1.6x (page faults on every large tensor).
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        if proc.returncode:
-            print(proc.stderr, file=sys.stderr)
-            raise SystemExit(f"worker failed for setting {setting}")
+        menv = dict(env)
+        menv.setdefault("MALLOC_MMAP_THRESHOLD_", "131072")
+        mproc = subprocess.run(
+            cmd + ["--phase", "memory"], env=menv, capture_output=True, text=True
+        )
+        for pr in (proc, mproc):
+            if pr.returncode:
+                print(pr.stderr, file=sys.stderr)
+                raise SystemExit(f"worker failed for setting {setting}")
         res = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+        mem = {
+            (m["frames"], m["strokes"], m["size"], m["kind"]): m["peak_mb"]
+            for m in (
+                json.loads(line) for line in mproc.stdout.splitlines() if line.startswith("{")
+            )
+        }
+        for r in res:
+            r["peak_mb"] = mem[(r["frames"], r["strokes"], r["size"], r["kind"])]
         all_results[label] = res
         print(f"{'frames':>6} {'strokes':>7} {'size':>5} {'kind':>5} | {'fwd ms':>8} {'fwd+bwd ms':>10} "
               f"{'peak MB':>8} | {'vs ref':>8} {'vs DiffVG 2x2':>13} {'vs prefilt':>10}")  # fmt: skip
