@@ -589,13 +589,17 @@ def test_contact_sheet_places_input_sketch_and_overlay():
 def test_load_svg_reads_back_the_fills_of_frame_svgs(tmp_path):
     from vecsketch.svg import load_svg
 
-    v = E.fill_closed(moving_video(T=2, N=3), [0.2, 0.4, 0.6, 0.5], min_fraction=1e-9, tolerance=1e9)
+    v = E.fill_closed(
+        moving_video(T=2, N=3), [0.2, 0.4, 0.6, 0.5], min_fraction=1e-9, tolerance=1e9
+    )
     fills = E.get_fills(v)
     assert fills is not None and len(fills) == 3
     E.frame_svgs(v, tmp_path)
     s = load_svg(tmp_path / "frame_00001.svg", dtype=torch.float64)
     assert s.fill_rule == fills.rule
-    torch.testing.assert_close(s.fills, torch.tensor(fills.colors, dtype=torch.float64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        s.fills, torch.tensor(fills.colors, dtype=torch.float64), atol=1e-6, rtol=0
+    )
     torch.testing.assert_close(s.points, v.points[1].double(), atol=1e-6, rtol=0)
     unfilled = moving_video(T=1, N=2)
     E.frame_svgs(unfilled, tmp_path / "b")
