@@ -78,6 +78,11 @@ class PeakRSS:
         self.mb = (self.peak - self.base) / 2**20
 
 
+def row_key(r: dict) -> tuple:
+    """What identifies a row across workers and thread settings."""
+    return (r["frames"], r["strokes"], r["size"], r["kind"])
+
+
 def scene(torch, frames, strokes, size, kind, device, seed=0):
     g = torch.Generator().manual_seed(seed)
     spread = 0.025 if kind == "short" else 0.15
@@ -152,10 +157,9 @@ def worker(args):
         reps = args.repeats
         f_med, f_min = time_call(torch, fwd, reps, device)
         fb_med, fb_min = time_call(torch, fwd_bwd, reps, device)
-        mem = float("nan")  # filled in from the memory phase
         inputs_mb = pts.numel() * 4 / 2**20
         row = dict(r, fwd_ms=f_med, fwd_min_ms=f_min, fwd_bwd_ms=fb_med, fwd_bwd_min_ms=fb_min,
-                   peak_mb=mem, image_mb=r["frames"] * 3 * H * W * 4 / 2**20, inputs_mb=inputs_mb)  # fmt: skip
+                   image_mb=r["frames"] * 3 * H * W * 4 / 2**20, inputs_mb=inputs_mb)  # fmt: skip
         work = r["frames"] * r["strokes"] * H * W
         if not args.no_reference and work <= args.reference_limit:
             ref_ms, _ = time_call(torch, lambda: fwd_bwd(render_strokes_reference), 1, device)
@@ -257,13 +261,13 @@ def main():
                 raise SystemExit(f"worker failed for setting {setting}")
         res = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
         mem = {
-            (m["frames"], m["strokes"], m["size"], m["kind"]): m["peak_mb"]
+            row_key(m): m["peak_mb"]
             for m in (
                 json.loads(line) for line in mproc.stdout.splitlines() if line.startswith("{")
             )
         }
         for r in res:
-            r["peak_mb"] = mem[(r["frames"], r["strokes"], r["size"], r["kind"])]
+            r["peak_mb"] = mem[row_key(r)]
         all_results[label] = res
         print(f"{'frames':>6} {'strokes':>7} {'size':>5} {'kind':>5} | {'fwd ms':>8} {'fwd+bwd ms':>10} "
               f"{'peak MB':>8} | {'vs ref':>8} {'vs DiffVG 2x2':>13} {'vs prefilt':>10}")  # fmt: skip
@@ -280,15 +284,9 @@ def main():
     if len(all_results) > 1:
         base_label = next(iter(all_results))
         print(f"\nfwd+bwd time relative to '{base_label}' (lower is better):")
-        base = {
-            (r["frames"], r["strokes"], r["size"], r["kind"]): r["fwd_bwd_ms"]
-            for r in all_results[base_label]
-        }
+        base = {row_key(r): r["fwd_bwd_ms"] for r in all_results[base_label]}
         for label, res in all_results.items():
-            ratios = [
-                r["fwd_bwd_ms"] / base[(r["frames"], r["strokes"], r["size"], r["kind"])]
-                for r in res
-            ]
+            ratios = [r["fwd_bwd_ms"] / base[row_key(r)] for r in res]
             print(f"  {label:<40} median ratio {statistics.median(ratios):.2f} "
                   f"(min {min(ratios):.2f}, max {max(ratios):.2f})")  # fmt: skip
     if args.json:

@@ -128,15 +128,16 @@ def step_cost(args) -> list[dict]:
     clip = synthetic_clip(frames=49, size=224)
     # an untrained atlas costs what a trained one costs (the same networks)
     atlas = LayeredAtlas(AtlasConfig.default(), 224, 224, 49).eval()
-    setups = [("cpu default (edge loss, 4 frames/step)", None, dict(frames_per_step=4))]
+    # (label, semantic loss, config, frames per step to extrapolate the measured step to)
+    setups = [("cpu default (edge loss, 4 frames/step)", None, dict(frames_per_step=4), None)]
     if not args.quick:
         tower = create_visual("RN101")
         # 22 frames x 5 views of RN101 need ~19 GB of autograd graph (docs/method.md): measure
         # 2 frames a step and extrapolate the per-frame terms linearly to the reference's 22.
         setups.append(("reference (RN101, 5 views), 2 frames/step", SemanticLoss.reference(tower),
-                       dict(frames_per_step=2)))  # fmt: skip
+                       dict(frames_per_step=2), 22))  # fmt: skip
     out = []
-    for label, semantic, kw in setups:
+    for label, semantic, kw, extrapolate_to in setups:
         cfg = SketchConfig(num_strokes=64, steps=2, warmup_steps=0, progress=False, **kw)
         sk = VideoSketcher(cfg, semantic=semantic)
         with PeakRSS() as mem:
@@ -151,18 +152,18 @@ def step_cost(args) -> list[dict]:
             fit_s=wall,
             **{f"{k}_s": v for k, v in st.items()},
         )
-        if kw["frames_per_step"] == 2:
-            per_frame = (st["render"] + st["semantic"] + st["backward"]) / 2
-            row["extrapolated_22_frames_step_s"] = (
-                22 * per_frame + st["consistency"] + st["optimizer"]
+        if extrapolate_to:
+            per_frame = (st["render"] + st["semantic"] + st["backward"]) / kw["frames_per_step"]
+            row[f"extrapolated_{extrapolate_to}_frames_step_s"] = (
+                extrapolate_to * per_frame + st["consistency"] + st["optimizer"]
             )
         out.append(row)
         print(f"{label:<45} step {row['step_s']:.3f} s (render {st['render']:.3f}, semantic {st['semantic']:.3f}, "
               f"atlas/consistency {st['consistency']:.3f}, backward {st['backward']:.3f}), "
               f"peak {mem.mb:.0f} MB", flush=True)  # fmt: skip
-        if "extrapolated_22_frames_step_s" in row:
-            print(f"{'':<45} extrapolated to 22 frames/step: {row['extrapolated_22_frames_step_s']:.1f} s",
-                  flush=True)  # fmt: skip
+        if extrapolate_to:
+            est = row[f"extrapolated_{extrapolate_to}_frames_step_s"]
+            print(f"{'':<45} extrapolated to {extrapolate_to} frames/step: {est:.1f} s", flush=True)
     return out
 
 

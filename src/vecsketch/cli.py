@@ -243,7 +243,7 @@ def _load_input_clip(args):
                      size=getattr(args, "size", None), crop=crop)  # fmt: skip
 
 
-def _apply(video, args, clip=None):
+def _apply(video, args):
     """The application options, in a fixed order; the background is loaded at the final size."""
     from vecsketch import export
 
@@ -356,14 +356,14 @@ def _run(cfg, clip, out: Path, args, t0: float, atlas_path=None) -> int:
         print(f"\ninterrupted: progress is saved in {out / 'checkpoints'}; "
               f"run the same command with --resume to continue", file=sys.stderr)  # fmt: skip
         return 130
-    paths = {"sketch": video.save(out / "sketch.npz")}
+    video.save(out / "sketch.npz")  # the result is safe before any export runs
+    paths = {}
     if sketcher.atlas is not None:
         paths["atlas"] = sketcher.atlas.save(out / "atlas.pt")
         sketcher.atlas.export(out / "atlas", clip)
         paths["atlas outputs"] = out / "atlas"
-    video, background = _apply(video, args, clip) if hasattr(args, "recolor") else (video, None)
-    paths.update(_export(video, out, clip, background, getattr(args, "quiet", False)))
-    paths.pop("sketch", None)  # export_all wrote sketch.npz again (with the applications)
+    video, background = _apply(video, args)
+    paths.update(_export(video, out, clip, background, args.quiet))
     _print_outputs(paths, out)
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -428,9 +428,8 @@ def cmd_apply(args) -> int:
         args.crop = "mask" if args.masks else None
         args.max_frames = video.num_frames
         clip = _load_input_clip(args)
-    video, background = _apply(video, args, clip)
-    paths = {"sketch": video.save(out / "sketch.npz")}
-    paths.update(_export(video, out, clip, background, False))
+    video, background = _apply(video, args)
+    paths = _export(video, out, clip, background, False)
     _print_outputs(paths, out)
     return 0
 
