@@ -32,6 +32,10 @@ class Bins:
         tiles; pair_rank: (P,) depth of the pair within its tile (0 = composited first).
     tile_batch, tile_y0, tile_x0: (A,) frame and pixel origin of each active tile.
     rank_order: (P,) pairs sorted by rank; rank_offsets: (K + 1,) python ints delimiting each rank.
+
+    Tiles are numbered by decreasing depth and pairs rank-major (``rank_order`` is the identity):
+    the pairs of rank r are ``rank_offsets[r]:rank_offsets[r + 1]`` and lie, in that order, in
+    tiles ``0 .. rank_offsets[r + 1] - rank_offsets[r] - 1``.
     """
 
     entry_piece: torch.Tensor
@@ -129,11 +133,27 @@ def bin_pieces(
     pair_rank = torch.arange(pair_key.shape[0], device=device) - torch.repeat_interleave(
         starts, tile_counts
     )
+    # Number the tiles by decreasing depth and the pairs rank-major: then the pairs of rank r
+    # are one contiguous block whose tiles are exactly tiles 0 .. A_r - 1, in order, and the
+    # compositing loops work on slices instead of gathering and scattering.
+    A = tile_ids.shape[0]
+    tile_order = torch.sort(tile_counts, descending=True, stable=True).indices
+    tile_pos = torch.empty_like(tile_order)
+    tile_pos[tile_order] = torch.arange(A, device=device)
+    pair_tile = tile_pos.index_select(0, pair_tile)
+    perm = torch.sort(pair_rank * A + pair_tile).indices
+    pair_pos = torch.empty_like(perm)
+    pair_pos[perm] = torch.arange(perm.shape[0], device=device)
+    entry_pair = pair_pos.index_select(0, entry_pair)
+    pair_stroke = pair_stroke.index_select(0, perm)
+    pair_tile = pair_tile.index_select(0, perm)
+    pair_rank = pair_rank.index_select(0, perm)
+    tile_ids = tile_ids.index_select(0, tile_order)
     tile_b = tile_ids // (ty_count * tx_count)
     rem = tile_ids % (ty_count * tx_count)
     tile_y0 = (rem // tx_count) * TILE
     tile_x0 = (rem % tx_count) * TILE
-    rank_order = torch.sort(pair_rank, stable=True).indices
+    rank_order = torch.arange(perm.shape[0], device=device)
     depth = int(tile_counts.max()) if tile_counts.numel() else 0
     rank_counts = torch.bincount(pair_rank, minlength=depth)
     offsets = [0] + torch.cumsum(rank_counts, 0).tolist()

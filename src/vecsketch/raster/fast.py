@@ -30,14 +30,16 @@ from torch.autograd.function import once_differentiable
 from vecsketch.bezier import bernstein
 from vecsketch.raster.binning import TILE, Bins, bin_pieces, chord_geometry
 from vecsketch.raster.pieces import Pieces, make_pieces
-from vecsketch.raster.profile import FILTER_RADIUS, coverage, coverage_grads
+from vecsketch.raster.profile import FILTER_RADIUS, coverage_fast, coverage_grads_fast
 
 #: Newton iterations per candidate pixel (from the chord projection, on a simple piece), by dtype:
 #: enough to converge to rounding error (the tests compare against the float64 reference).
-NEWTON_STEPS = {torch.float32: 4, torch.float64: 6}
+NEWTON_STEPS = {torch.float32: 3, torch.float64: 6}
 #: Entries processed at once (x 64 pixels): bounds transient memory.
 CHUNK_ENTRIES = 1 << 14
 _PIX = TILE * TILE
+_PIX_BITS = _PIX.bit_length() - 1
+assert 1 << _PIX_BITS == _PIX
 _FAR = 1e30  # "no candidate": far beyond any reach, but finite (0 * inf would be NaN)
 
 _OFFSETS: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, torch.Tensor]] = {}
@@ -54,8 +56,12 @@ def _pixel_offsets(dtype, device):
 class _Geometry:
     """Per-piece data the candidate search gathers from (no per-pixel state).
 
-    Stored column-wise (each row a contiguous (M,) tensor) so that per-candidate gathers are
-    cheap ``index_select`` calls and the Newton loop runs on contiguous arrays.
+    ``chord`` (M, 6) rows (a_x, a_y, e_x, e_y, 1/|e|^2, (reach + hull deviation)^2) for culling;
+    ``coef`` (_NCOEF, M) columns gathered per candidate in one ``index_select``: the piece in the
+    power basis relative to its start, c(s) - c(0) = ((A s + B) s + C) s, with the multiples the
+    Newton steps need (3A, 2B, 6A), its end vector A + B + C, the chord-projection cubic
+    sigma(s) = (c(s) - c(0)) . e / |e|^2 and the tight flag. x and y sit in adjacent rows so that
+    every step works on (2, C) blocks: half the tensor operations of separate x and y columns.
     """
 
     def __init__(self, pieces: Pieces, reach: torch.Tensor):
@@ -66,10 +72,15 @@ class _Geometry:
         lim = reach[pieces.stroke] + dev + 1e-4
         self.chord = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
         pw = pieces.power()  # (M, 4, 2): a, b, c, d
-        # sigma(s) = (c(s) - c(0)) . e / |e|^2: where the piece point c(s) projects on the chord.
-        # Strictly increasing on a simple piece (c' . e > 0), from 0 to 1.
+        A, B, C = pw[:, 0], pw[:, 1], pw[:, 2]
+        # sigma(s): where the piece point c(s) projects on the chord; strictly increasing on a
+        # simple piece (c' . e > 0), from 0 to 1.
         sig = (pw[:, :3] * e[:, None, :]).sum(-1) * inv[:, None]  # (M, 3): s^3, s^2, s coefs
-        self.coef = torch.cat((pw.reshape(-1, 8), sig), 1).t().contiguous()  # (11, M)
+        cols = (A, B, C, 3.0 * A, 2.0 * B, 6.0 * A, A + B + C)
+        self.coef = torch.cat(
+            [x.t() for x in cols]
+            + [sig.t(), (3.0 * sig[:, 0:1]).t(), (2.0 * sig[:, 1:2]).t(), pieces.tight[None].to(A.dtype)]
+        ).contiguous()  # (_NCOEF, M)
         self.t0 = pieces.t0
         self.dt = pieces.dt
         self.stroke = pieces.stroke
@@ -77,184 +88,162 @@ class _Geometry:
         self.any_tight = bool(pieces.tight.any())
 
 
-class _Cubic:
-    """A batch of cubics c(s) - q = ((a s + b) s + c) s - q' (one per candidate), in columns."""
-
-    def __init__(self, ax, ay, bx, by, cx, cy, qx, qy):
-        self.ax, self.ay, self.bx, self.by, self.cx, self.cy = ax, ay, bx, by, cx, cy
-        self.qx, self.qy = qx, qy  # pixel relative to the piece start c(0)
-        self.a3x, self.a3y = 3.0 * ax, 3.0 * ay
-        self.a6x, self.a6y = 6.0 * ax, 6.0 * ay
-        self.b2x, self.b2y = 2.0 * bx, 2.0 * by
-
-    def subset(self, idx: torch.Tensor) -> _Cubic:
-        f = [
-            x.index_select(0, idx)
-            for x in (self.ax, self.ay, self.bx, self.by, self.cx, self.cy, self.qx, self.qy)
-        ]
-        return _Cubic(*f)
-
-    def offset(self, s):
-        """c(s) - q as (x, y)."""
-        px = torch.addcmul(self.cx, torch.addcmul(self.bx, self.ax, s), s).mul_(s).sub_(self.qx)
-        py = torch.addcmul(self.cy, torch.addcmul(self.by, self.ay, s), s).mul_(s).sub_(self.qy)
-        return px, py
-
-    def newton(self, s, lo, hi, steps: int):
-        """Safeguarded Newton on g = (c(s) - q) . c'(s), half the derivative of the squared
-        distance: the bracket [lo, hi] shrinks toward the sign change of g (a minimum), and a
-        step that leaves it, or meets non-positive curvature, becomes a bisection."""
-        for _ in range(steps):
-            px, py = self.offset(s)
-            vx = torch.addcmul(self.cx, torch.addcmul(self.b2x, self.a3x, s), s)
-            vy = torch.addcmul(self.cy, torch.addcmul(self.b2y, self.a3y, s), s)
-            g = torch.addcmul(px * vx, py, vy)
-            h = torch.addcmul(vx * vx, vy, vy)
-            h.addcmul_(px, torch.addcmul(self.b2x, self.a6x, s))
-            h.addcmul_(py, torch.addcmul(self.b2y, self.a6y, s))
-            up = g > 0
-            hi = torch.where(up, s, hi)
-            lo = torch.where(up, lo, s)
-            step = s - g / h.clamp_min(1e-30)
-            ok = (h > 0) & (step >= lo) & (step <= hi)
-            # a degenerate piece (c' = 0) has g = 0 and stays where it is
-            s = torch.where(ok, step, torch.where(g == 0, s, 0.5 * (lo + hi)))
-        return s
-
-    def plain_newton(self, s, steps: int):
-        """Unguarded Newton steps (clamped to [0, 1]); returns s and which did not converge."""
-        tol = 1e-5 if s.dtype == torch.float32 else 1e-10
-        for i in range(steps):
-            px, py = self.offset(s)
-            vx = torch.addcmul(self.cx, torch.addcmul(self.b2x, self.a3x, s), s)
-            vy = torch.addcmul(self.cy, torch.addcmul(self.b2y, self.a3y, s), s)
-            g = torch.addcmul(px * vx, py, vy)
-            h = torch.addcmul(vx * vx, vy, vy)
-            h.addcmul_(px, torch.addcmul(self.b2x, self.a6x, s))
-            h.addcmul_(py, torch.addcmul(self.b2y, self.a6y, s))
-            convex = h > 0
-            new = torch.where(convex, s - g / h.clamp_min(1e-30), s).clamp_(0.0, 1.0)
-            if i == steps - 1:
-                # converged: a convex point that no longer moves (or rests on an end, downhill)
-                moved = (new - s).abs() > tol
-                at_end = ((new == 0.0) & (g >= 0)) | ((new == 1.0) & (g <= 0))
-                unsure = ~convex | (moved & ~at_end)
-            s = new
-        return s, unsure
-
-    def dist2(self, s):
-        px, py = self.offset(s)
-        return torch.addcmul(px * px, py, py)
+# rows of _Geometry.coef
+_A, _B, _C, _A3, _B2, _A6, _E1 = (slice(2 * i, 2 * i + 2) for i in range(7))
+_SA, _SB, _SC, _SA3, _SB2, _TIGHT = 14, 15, 16, 17, 18, 19
+_NCOEF = 20
+#: Samples of the sampled search (tight pieces and unconverged candidates).
+_SEARCH_SAMPLES = 9
 
 
-_TIGHT_SAMPLES = 8
+def _offset(cf: torch.Tensor, nq: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """(2, C) c(s) - q, from coefficient columns ``cf`` and ``nq`` = -(q - c(0))."""
+    p = torch.addcmul(cf[_B], cf[_A], s)
+    p = torch.addcmul(cf[_C], p, s)
+    return torch.addcmul(nq, p, s)
 
 
-def _tight_search(cub: _Cubic, steps: int):
-    """Global search on tight pieces: the best of 9 samples, then Newton in its neighbourhood."""
-    grid = torch.linspace(0.0, 1.0, _TIGHT_SAMPLES + 1, dtype=cub.ax.dtype, device=cub.ax.device)
-    f = torch.stack([cub.dist2(grid[i].expand_as(cub.ax)) for i in range(_TIGHT_SAMPLES + 1)])
-    i = f.argmin(0)
-    s = grid[i]
-    lo = grid[(i - 1).clamp_min(0)]
-    hi = grid[(i + 1).clamp_max(_TIGHT_SAMPLES)]
-    return cub.newton(s, lo, hi, steps + 2)
+def _g_h(cf, nq, s):
+    """Half the first and second derivatives of |c(s) - q|^2: g = (c - q) . c', h = |c'|^2 +
+    (c - q) . c''. Returns (g, h), each (C,)."""
+    p = _offset(cf, nq, s)
+    v = torch.addcmul(cf[_C], torch.addcmul(cf[_B2], cf[_A3], s), s)
+    w = torch.addcmul(cf[_B2], cf[_A6], s)
+    g = torch.addcmul(p[0] * v[0], p[1], v[1])
+    h = v[0] * v[0]
+    h.addcmul_(v[1], v[1]).addcmul_(p[0], w[0]).addcmul_(p[1], w[1])
+    return g, h
 
 
-def _candidates(geo: _Geometry, bins: Bins, e0: int, e1: int, height: int, width: int):
+def _dist2(p: torch.Tensor) -> torch.Tensor:
+    return torch.addcmul(p[0] * p[0], p[1], p[1])
+
+
+def _bracketed_newton(cf, nq, s, lo, hi, steps: int):
+    """Safeguarded Newton on g: the bracket [lo, hi] shrinks toward the sign change of g (a
+    minimum), and a step that leaves it, or meets non-positive curvature, becomes a bisection."""
+    for _ in range(steps):
+        g, h = _g_h(cf, nq, s)
+        up = g > 0
+        hi = torch.where(up, s, hi)
+        lo = torch.where(up, lo, s)
+        step = s - g / h.clamp_min(1e-30)
+        ok = (h > 0) & (step >= lo) & (step <= hi)
+        # a degenerate piece (c' = 0) has g = 0 and stays where it is
+        s = torch.where(ok, step, torch.where(g == 0, s, 0.5 * (lo + hi)))
+    return s
+
+
+def _sampled_search(cf, nq, steps: int):
+    """Global search: the best of evenly spaced samples, then the bracketed Newton between its
+    neighbours (which hold a local minimum of the distance, as both are no better)."""
+    k = _SEARCH_SAMPLES - 1
+    grid = torch.linspace(0.0, 1.0, k + 1, dtype=cf.dtype, device=cf.device)
+    p = torch.addcmul(cf[_B, :, None], cf[_A, :, None], grid)
+    p = torch.addcmul(cf[_C, :, None], p, grid)
+    p = torch.addcmul(nq[:, :, None], p, grid)  # (2, C, k + 1)
+    i = _dist2(p).argmin(1)
+    s = i.to(cf.dtype) / k
+    lo = (s - 1.0 / k).clamp_min_(0.0)
+    hi = (s + 1.0 / k).clamp_max_(1.0)
+    return _bracketed_newton(cf, nq, s, lo, hi, steps)
+
+
+def _candidates(
+    geo: _Geometry, bins: Bins, e0: int, e1: int, height: int, width: int, want_point=True
+):
     """Surviving (pair, pixel) candidates of entries [e0, e1) and their closest points.
 
-    Returns flat (C,) = pair * 64 + pixel, piece (C,), s (C,) local parameter, rx, ry (C,) the
-    vector from the pixel centre to its closest point, and d (C,) its length.
+    Returns flat (C,) = pair * 16 + pixel, piece (C,), s (C,) local parameter, rx, ry (C,) the
+    vector from the pixel centre to its closest point, and d (C,) its length (s, rx and ry are
+    None unless ``want_point``: the forward pass needs only d).
     """
     dtype = geo.coef.dtype
+    device = geo.coef.device
     steps = NEWTON_STEPS[dtype]
-    offx, offy = _pixel_offsets(dtype, geo.coef.device)
+    offx, offy = _pixel_offsets(dtype, device)
     pc = bins.entry_piece[e0:e1]
+    E = pc.shape[0]
     tile = bins.pair_tile.index_select(0, bins.entry_pair[e0:e1])
-    org = torch.stack(
-        (bins.tile_x0.index_select(0, tile), bins.tile_y0.index_select(0, tile)), 1
-    ).to(dtype)
-    ch = geo.chord[pc]
-    ax, ay, ex, ey, inv, lim2 = (ch[:, i : i + 1] for i in range(6))
+    ch = geo.chord.index_select(0, pc)
     # chord test on the tile's pixels: exact culling (see binning.chord_geometry)
-    rx = offx + (org[:, 0:1] - ax)
-    ry = offy + (org[:, 1:2] - ay)
-    u = torch.addcmul(rx * ex, ry, ey).mul_(inv).clamp_(0.0, 1.0)
+    buf = torch.empty((3, E, _PIX), dtype=dtype, device=device)  # u, rx, ry: q - c(0)
+    ox = bins.tile_x0.index_select(0, tile).to(dtype).sub_(ch[:, 0])
+    oy = bins.tile_y0.index_select(0, tile).to(dtype).sub_(ch[:, 1])
+    rx = torch.add(offx, ox[:, None], out=buf[1])
+    ry = torch.add(offy, oy[:, None], out=buf[2])
+    ex, ey = ch[:, 2:3], ch[:, 3:4]
+    u = torch.mul(rx, ex, out=buf[0]).addcmul_(ry, ey).mul_(ch[:, 4:5]).clamp_(0.0, 1.0)
     dx = torch.addcmul(rx, u, ex, value=-1.0)
     dy = torch.addcmul(ry, u, ey, value=-1.0)
-    keep = torch.addcmul(dx * dx, dy, dy) <= lim2
+    keep = torch.addcmul(dx * dx, dy, dy) <= ch[:, 5:6]
     if width % TILE or height % TILE:
-        keep &= (org[:, 0:1] + offx < width) & (org[:, 1:2] + offy < height)
-    tl, p = keep.nonzero(as_tuple=True)
-    u = u[tl, p]
-    piece = pc[tl]
-    c = [geo.coef[k].index_select(0, piece) for k in range(11)]
-    ca_x, ca_y, cb_x, cb_y, cc_x, cc_y, cd_x, cd_y, sa, sb, sc = c
+        keep &= (ox[:, None] + ch[:, 0:1] + offx < width) & (oy[:, None] + ch[:, 1:2] + offy < height)
+    idx = keep.view(-1).nonzero().view(-1)
+    entry = idx >> _PIX_BITS  # shifts: int64 // and % cost 20x more on CPU
+    flat = (bins.entry_pair[e0:e1] << _PIX_BITS).index_select(0, entry).add_(idx & (_PIX - 1))
+    piece = pc.index_select(0, entry)
+    g = buf.view(3, -1).index_select(1, idx)
+    u, nq = g[0], g[1:].neg_()
+    cf = geo.coef.index_select(1, piece)  # (_NCOEF, C)
     # Initial guess: the piece point whose chord projection is the pixel's, sigma(s) = u (two
     # Newton steps on the monotone cubic sigma; this absorbs uneven speed along the piece).
-    s = u.clone()
-    sa3, sb2 = 3.0 * sa, 2.0 * sb
+    s = u
     for _ in range(2):
-        val = torch.addcmul(sc, torch.addcmul(sb, sa, s), s).mul_(s).sub_(u)
-        der = torch.addcmul(sc, torch.addcmul(sb2, sa3, s), s)
-        s = torch.where(der > 0, s - val / der.clamp_min(1e-30), s).clamp_(0.0, 1.0)
-    cub = _Cubic(
-        ca_x, ca_y, cb_x, cb_y, cc_x, cc_y, org[tl, 0] + offx[p] - cd_x, org[tl, 1] + offy[p] - cd_y
-    )
-    # Plain Newton converges in a few steps from there on the usual, convex case; candidates it
-    # leaves unconverged (a concave stretch, an end reached, slow convergence) get the
-    # safeguarded search on [0, 1].
-    s, unsure = cub.plain_newton(s, steps)
-    ui = unsure.nonzero()[:, 0]
-    if ui.numel():
-        sub = cub.subset(ui)
-        s[ui] = sub.newton(
-            s[ui], torch.zeros_like(ui, dtype=dtype), torch.ones_like(ui, dtype=dtype), steps + 2
-        )
-    d2 = cub.dist2(s)
-    if geo.any_tight:
-        ti = geo.tight.index_select(0, piece).nonzero()[:, 0]
-        if ti.numel():
-            sub = cub.subset(ti)
-            st = _tight_search(sub, steps)
-            d2t = sub.dist2(st)
-            better = d2t < d2.index_select(0, ti)
-            bi = ti[better]
-            s[bi] = st[better]
-            d2[bi] = d2t[better]
+        val = torch.addcmul(cf[_SC], torch.addcmul(cf[_SB], cf[_SA], s), s).mul_(s).sub_(u)
+        der = torch.addcmul(cf[_SC], torch.addcmul(cf[_SB2], cf[_SA3], s), s)
+        s = torch.addcdiv(s, val, der.clamp_min_(1e-6), value=-1.0).clamp_(0.0, 1.0)
+    # Plain Newton converges in a few steps from there on the usual, convex case. Where the
+    # curvature is negative it steps downhill by |h| instead (no branch: torch.where costs here
+    # what ten arithmetic operations do).
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    for i in range(steps):
+        gd, h = _g_h(cf, nq, s)
+        new = torch.addcdiv(s, gd, h.abs().clamp_min(1e-30), value=-1.0).clamp_(0.0, 1.0)
+        if i == steps - 1:
+            # not converged: concave here, or still moving (an end just reached included)
+            unsure = (h <= 0) | ((new - s).abs_() > tol)
+        s = new
+    d2 = _dist2(_offset(cf, nq, s))
+    # Candidates left unsure, and all those of tight pieces (where a pixel may see two local
+    # minima), get the sampled search; the better of the two answers wins.
+    sub_mask = unsure | (cf[_TIGHT] > 0.5) if geo.any_tight else unsure
+    si = sub_mask.nonzero().view(-1)
+    if si.numel():
+        cf_s, nq_s = cf.index_select(1, si), nq.index_select(1, si)
+        ss = _sampled_search(cf_s, nq_s, steps + 2)
+        d2s = _dist2(_offset(cf_s, nq_s, ss))
+        old = d2.index_select(0, si)
+        better = d2s < old
+        s.index_copy_(0, si, torch.where(better, ss, s.index_select(0, si)))
+        d2.index_copy_(0, si, torch.minimum(d2s, old))
     # Away from a tight piece the squared distance has at most one interior minimum, so the
     # answer is the search's point or an end of the piece: compare with both ends.
-    e0x, e0y = -cub.qx, -cub.qy
-    e1x = ca_x + cb_x + cc_x - cub.qx
-    e1y = ca_y + cb_y + cc_y - cub.qy
-    d2_0 = torch.addcmul(e0x * e0x, e0y, e0y)
-    d2_1 = torch.addcmul(e1x * e1x, e1y, e1y)
+    d2_0 = _dist2(nq)
+    d2_1 = _dist2(cf[_E1] + nq)
+    best = torch.minimum(torch.minimum(d2, d2_0), d2_1)
+    if not want_point:
+        return flat, piece, None, None, None, best.sqrt_()
     use0 = d2_0 < d2
-    d2 = torch.where(use0, d2_0, d2)
-    use1 = d2_1 < d2
-    d2 = torch.where(use1, d2_1, d2)
+    use1 = d2_1 < torch.minimum(d2, d2_0)
     s = torch.where(use1, 1.0, torch.where(use0, 0.0, s))
-    px, py = cub.offset(s)
-    d = d2.sqrt_()
-    flat = bins.entry_pair[e0:e1][tl] * _PIX + p
-    return flat, piece, s, px, py, d
+    p = _offset(cf, nq, s)
+    return flat, piece, s, p[0], p[1], best.sqrt_()
 
 
-def _all_candidates(geo, bins, height, width):
+def _all_candidates(geo, bins, height, width, want_point=True):
+    E = bins.entry_piece.shape[0]
     outs = [
-        _candidates(
-            geo, bins, e0, min(e0 + CHUNK_ENTRIES, bins.entry_piece.shape[0]), height, width
-        )
-        for e0 in range(0, bins.entry_piece.shape[0], CHUNK_ENTRIES)
+        _candidates(geo, bins, e0, min(e0 + CHUNK_ENTRIES, E), height, width, want_point)
+        for e0 in range(0, E, CHUNK_ENTRIES)
     ]
     if not outs:
         z = geo.coef.new_zeros(0)
         zl = bins.entry_pair.new_zeros(0)
-        return zl, zl, z, z, z, z
+        return (zl, zl) + ((z, z, z) if want_point else (None, None, None)) + (z,)
     if len(outs) == 1:
         return outs[0]
-    return tuple(torch.cat(x) for x in zip(*outs, strict=True))
+    return tuple(None if x[0] is None else torch.cat(x) for x in zip(*outs, strict=True))
 
 
 class _TilePixels:
@@ -301,16 +290,16 @@ class _TilePixels:
 
 
 def _composite_forward(bins: Bins, alpha: torch.Tensor, rgb: torch.Tensor, state: torch.Tensor):
-    """Over-composite every tile's layers in depth order, in place on ``state`` (A, 64, 3).
+    """Over-composite every tile's layers in depth order, in place on ``state`` (A, 16, 3).
 
-    alpha: (P, 64) per pair and pixel; rgb: (P, 3) per pair.
+    alpha: (P, 16) per pair and pixel; rgb: (P, 3) per pair. Rank r's pairs are a contiguous
+    block over tiles 0 .. A_r - 1 (see :class:`Bins`), so each step works on slices.
     """
     off = bins.rank_offsets
     for r in range(len(off) - 1):
-        sel = bins.rank_order[off[r] : off[r + 1]]
-        tl = bins.pair_tile[sel]
-        st = state[tl]
-        state[tl] = torch.addcmul(st, alpha[sel].unsqueeze(-1), rgb[sel].unsqueeze(1) - st)
+        a_r = alpha[off[r] : off[r + 1]].unsqueeze(-1)
+        st = state[: off[r + 1] - off[r]]
+        st.addcmul_(a_r, rgb[off[r] : off[r + 1]].unsqueeze(1) - st)
     return state
 
 
@@ -318,6 +307,28 @@ def _background_state(bins, pix, bg_color, bg_image):
     if bg_image is not None:
         return pix.gather(bg_image)
     return bg_color.view(1, 1, 3).expand(bins.num_tiles, _PIX, 3).clone()
+
+
+def _winners(flat: torch.Tensor, d: torch.Tensor, reach: torch.Tensor, size: int) -> torch.Tensor:
+    """Indices of the candidates that carry the gradient: for every (pair, pixel) ``flat`` the
+    nearest piece (ties: the first candidate), if it lies within the stroke's ``reach``."""
+    C = flat.shape[0]
+    cand = torch.arange(C, device=flat.device)
+    if d.dtype == torch.float32 and C < 2**31:
+        # One pass: a non-negative float's bit pattern orders like the float, so (bits << 32 |
+        # index) is a key whose minimum is the nearest candidate, and among equals the first.
+        key = (d.view(torch.int32).to(torch.int64) << 32) | cand
+        best = torch.full((size,), torch.iinfo(torch.int64).max, device=flat.device)
+        best.scatter_reduce_(0, flat, key, reduce="amin", include_self=True)
+        won = best.index_select(0, flat) == key
+    else:
+        dd = torch.full((size,), _FAR, dtype=d.dtype, device=d.device)
+        dd.scatter_reduce_(0, flat, d, reduce="amin", include_self=True)
+        won = d == dd.index_select(0, flat)
+        first = torch.full((size,), C, dtype=torch.long, device=flat.device)
+        first.scatter_reduce_(0, flat[won], cand[won], reduce="amin", include_self=True)
+        won &= first.index_select(0, flat) == cand
+    return (won & (d < reach)).nonzero().view(-1)
 
 
 class RenderStrokesFunction(torch.autograd.Function):
@@ -339,9 +350,9 @@ class RenderStrokesFunction(torch.autograd.Function):
         pieces = make_pieces(pts, reach)
         bins = bin_pieces(pieces, reach, N, B, height, width)
         geo = _Geometry(pieces, reach)
-        flat, piece, _, _, _, d = _all_candidates(geo, bins, height, width)
+        flat, piece, _, _, _, d = _all_candidates(geo, bins, height, width, want_point=False)
         # max coverage over a stroke's pieces = coverage of the nearest piece (monotone in d)
-        cov = coverage(d, w.index_select(0, geo.stroke.index_select(0, piece)))
+        cov = coverage_fast(d, w.index_select(0, geo.stroke.index_select(0, piece)))
         ps = bins.pair_stroke
         alpha = torch.zeros(bins.num_pairs * _PIX, dtype=dtype, device=device)
         alpha.scatter_reduce_(0, flat, cov, reduce="amax", include_self=True)
@@ -357,6 +368,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         pix.scatter(out, state)
         ctx.bins = bins
         ctx.pieces = pieces
+        ctx.geo = geo  # per piece, like pieces: recomputing it costs more than keeping it
         ctx.shape = (B, N, height, width)
         ctx.bg_kind = "image" if bg_image is not None else "color"
         ctx.save_for_backward(points, widths, colors, bg_color if bg_image is None else bg_image)
@@ -381,21 +393,14 @@ class RenderStrokesFunction(torch.autograd.Function):
         rgb = col[ps, :3]
 
         # Recompute the distances; the nearest piece of each (pair, pixel) wins (ties: first).
-        geo = _Geometry(pieces, reach)
+        geo: _Geometry = ctx.geo
         flat, piece, s, rx, ry, d = _all_candidates(geo, bins, height, width)
-        dd = torch.full((P * _PIX,), _FAR, dtype=dtype, device=device)
-        dd.scatter_reduce_(0, flat, d, reduce="amin", include_self=True)
         stroke = geo.stroke.index_select(0, piece)
-        win = (d == dd.index_select(0, flat)) & (d < reach.index_select(0, stroke))
-        cand = torch.arange(flat.shape[0], device=device)
-        first = torch.full((P * _PIX,), flat.shape[0], dtype=torch.long, device=device)
-        first.scatter_reduce_(0, flat[win], cand[win], reduce="amin", include_self=True)
-        win &= first.index_select(0, flat) == cand
-        win_idx = win.nonzero()[:, 0]
+        win_idx = _winners(flat, d, reach.index_select(0, stroke), P * _PIX)
         flat_w = flat.index_select(0, win_idx)
         stroke_w = stroke.index_select(0, win_idx)
         d_w = d.index_select(0, win_idx)
-        cov_w, dcov_dd, dcov_dw = coverage_grads(d_w, w.index_select(0, stroke_w))
+        cov_w, dcov_dd, dcov_dw = coverage_grads_fast(d_w, w.index_select(0, stroke_w))
         cov = torch.zeros(P * _PIX, dtype=dtype, device=device)
         cov.index_copy_(0, flat_w, cov_w)
         cov = cov.view(P, _PIX)
@@ -405,15 +410,15 @@ class RenderStrokesFunction(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         G = pix.gather(grad_out)  # (A, 64, 3)
         off = bins.rank_offsets
-        # Transmittance above every layer: the depth loop run backwards.
+        # Transmittance above every layer: the depth loop run backwards (rank r's pairs are the
+        # block off[r]:off[r + 1], over tiles 0 .. A_r - 1).
         trans = torch.empty((P, _PIX), dtype=dtype, device=device)
         acc = torch.ones((bins.num_tiles, _PIX), dtype=dtype, device=device)
+        one_minus = 1.0 - alpha
         for r in range(len(off) - 2, -1, -1):
-            sel = bins.rank_order[off[r] : off[r + 1]]
-            tl = bins.pair_tile[sel]
-            at = acc[tl]
-            trans[sel] = at
-            acc[tl] = at * (1.0 - alpha[sel])
+            n = off[r + 1] - off[r]
+            trans[off[r] : off[r + 1]] = acc[:n]
+            acc[:n].mul_(one_minus[off[r] : off[r + 1]])
         # Backdrop of every layer (the composite beneath it): the depth loop run forwards.
         state = _background_state(
             bins,
@@ -423,17 +428,17 @@ class RenderStrokesFunction(torch.autograd.Function):
         )
         g_alpha = torch.empty((P, _PIX), dtype=dtype, device=device)
         g_rgb = torch.empty((P, 3), dtype=dtype, device=device)
+        at = alpha * trans
         for r in range(len(off) - 1):
-            sel = bins.rank_order[off[r] : off[r + 1]]
-            tl = bins.pair_tile[sel]
-            st = state[tl]
-            gt = G[tl]
-            diff = rgb[sel].unsqueeze(1) - st
-            t_r = trans[sel]
-            a_r = alpha[sel]
-            g_alpha[sel] = (gt * diff).sum(-1) * t_r
-            g_rgb[sel] = (gt * (a_r * t_r).unsqueeze(-1)).sum(1)
-            state[tl] = torch.addcmul(st, a_r.unsqueeze(-1), diff)
+            blk, n = slice(off[r], off[r + 1]), off[r + 1] - off[r]
+            st = state[:n]
+            gt = G[:n]
+            diff = rgb[blk].unsqueeze(1) - st  # (n, 16, 3)
+            torch.sum(gt * diff, -1, out=g_alpha[blk])
+            # sum over the tile's pixels of g * alpha * T: a batched (1 x 16) @ (16 x 3)
+            torch.bmm(at[blk].unsqueeze(1), gt, out=g_rgb[blk].unsqueeze(1))
+            st.addcmul_(alpha[blk].unsqueeze(-1), diff)
+        g_alpha.mul_(trans)
 
         grad_colors = grad_w = grad_pts = None
         if need_col:
@@ -443,7 +448,7 @@ class RenderStrokesFunction(torch.autograd.Function):
             grad_colors = grad_colors.view(B, N, 4)
         if need_pts or need_w:
             gc = (g_alpha.view(-1).index_select(0, flat_w)) * opacity.view(-1).index_select(
-                0, flat_w // _PIX
+                0, flat_w >> _PIX_BITS
             )
             if need_w:
                 grad_w = torch.zeros(S, dtype=dtype, device=device)
@@ -461,10 +466,13 @@ class RenderStrokesFunction(torch.autograd.Function):
                     s.index_select(0, win_idx),
                     geo.dt.index_select(0, piece_w),
                 )
-                vec = torch.stack((rx.index_select(0, win_idx), ry.index_select(0, win_idx)), -1)
-                vec = vec * g_d[:, None]
-                grad_pts = torch.zeros((S, 4, 2), dtype=dtype, device=device)
-                grad_pts.index_add_(0, stroke_w, bernstein(t)[:, :, None] * vec[:, None, :])
+                vx = rx.index_select(0, win_idx).mul_(g_d)
+                vy = ry.index_select(0, win_idx).mul_(g_d)
+                # (Cw, 4, 2) contributions B_k(t) v, summed per stroke by one flat scatter
+                contrib = bernstein(t)[:, :, None] * torch.stack((vx, vy), -1)[:, None, :]
+                slot = (stroke_w * 8)[:, None] + torch.arange(8, device=device)
+                grad_pts = torch.zeros(S * 8, dtype=dtype, device=device)
+                grad_pts.scatter_add_(0, slot.view(-1), contrib.view(-1))
                 grad_pts = grad_pts.view(B, N, 4, 2)
 
         # Background: what shows through all the layers.

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from vecsketch.bezier import derivative, power_coefficients, split, subcurve
+from vecsketch.bezier import power_coefficients, split, subcurve
 
 #: Target piece length (control-polygon length, pixels) of the initial uniform split.
 PIECE_LENGTH = 8.0
@@ -44,13 +44,16 @@ class Pieces:
     dt: torch.Tensor
     ctrl: torch.Tensor
     tight: torch.Tensor
+    pw: torch.Tensor | None = None  # (M, 4, 2) power coefficients, if already computed
 
     def __len__(self) -> int:
         return self.stroke.shape[0]
 
     def power(self) -> torch.Tensor:
         """(M, 4, 2) local power-basis coefficients (a, b, c, d) in s."""
-        return power_coefficients(self.ctrl)
+        if self.pw is None:
+            self.pw = power_coefficients(self.ctrl)
+        return self.pw
 
 
 def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
@@ -68,25 +71,32 @@ def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
     return ~degenerate & (~simple | (poly > max_len))
 
 
-def _tight(ctrl: torch.Tensor, reach: torch.Tensor) -> torch.Tensor:
+def _tight(
+    ctrl: torch.Tensor, pw: torch.Tensor, reach: torch.Tensor, non_simple: torch.Tensor
+) -> torch.Tensor:
     """Pieces on which a pixel within reach may see two local minima of the distance.
 
     A pixel within reach r of a convex arc that turns less than 90 degrees, and whose radius of
     curvature exceeds r, sees a single local minimum along it. Pieces that break this (sharp
     bends, cusps, pieces left non-simple after the last halving) are "tight" and get a sampled
     search. The curvature |c' x c''| / |c'|^3 is sampled at 5 points with a 25 % margin.
+
+    Args:
+        ctrl, pw: (M, 4, 2) control points and power coefficients (a, b, c, d) of the pieces;
+        reach: (M,);
+        non_simple: (M,) bool, pieces that failed the simplicity test.
     """
-    tt = torch.linspace(0.0, 1.0, 5, dtype=ctrl.dtype, device=ctrl.device).expand(ctrl.shape[0], 5)
-    d1 = derivative(ctrl, tt)
-    d2 = derivative(ctrl, tt, order=2)
-    cross = (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]).abs()
-    speed = d1.norm(dim=-1)
-    kappa = (cross / (speed**3).clamp_min(1e-30)).amax(-1)
+    t = torch.linspace(0.0, 1.0, 5, dtype=pw.dtype, device=pw.device)[:, None]  # (5, 1)
+    a, b, c = pw[:, None, 0], pw[:, None, 1], pw[:, None, 2]  # (M, 1, 2)
+    d1 = torch.addcmul(c, torch.addcmul(2.0 * b, 3.0 * a, t), t)  # (M, 5, 2)
+    d2 = torch.addcmul(2.0 * b, 6.0 * a, t)
+    cross = (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]).abs_()
+    speed2 = (d1 * d1).sum(-1)
+    # 1.25 kappa reach >= 1, without dividing by a speed that may vanish
+    bent = (((1.25 * reach[:, None]) * cross >= speed2 * speed2.sqrt()) & (cross > 0)).any(-1)
     poly = (ctrl[:, 1:] - ctrl[:, :-1]).norm(dim=-1).sum(-1)
     scale = ctrl.abs().amax(dim=(1, 2)) + 1.0
-    return ((1.25 * kappa * reach >= 1.0) | _needs_split(ctrl, float("inf"))) & (
-        poly > 1e-9 * scale
-    )
+    return (bent | non_simple) & (poly > 1e-9 * scale)
 
 
 def make_pieces(
@@ -101,33 +111,47 @@ def make_pieces(
         :class:`Pieces`.
     """
     S = points.shape[0]
-    dtype, device = points.dtype, points.device
+    device = points.device
+    dtype = points.dtype
     poly = (points[:, 1:] - points[:, :-1]).norm(dim=-1).sum(-1)
     m = torch.ceil(poly / piece_length).clamp(1, MAX_INITIAL_PIECES).long()
     stroke = torch.repeat_interleave(torch.arange(S, device=device), m)
     first = torch.repeat_interleave(torch.cumsum(m, 0) - m, m)
     j = torch.arange(stroke.shape[0], device=device) - first
-    mm = m[stroke].to(dtype)
+    mm = m.index_select(0, stroke).to(dtype)
     t0 = j.to(dtype) / mm
     dt = 1.0 / mm
-    ctrl = subcurve(points[stroke], t0, t0 + dt)
+    ctrl = subcurve(points.index_select(0, stroke), t0, t0 + dt)
     done: list[tuple[torch.Tensor, ...]] = []
-    for _ in range(MAX_DEPTH):
+    non_simple = None  # of the last round's pieces, when the rounds ran out
+    for depth in range(MAX_DEPTH + 1):
         if stroke.numel() == 0:
             break
         split_mask = _needs_split(ctrl, 2.0 * piece_length)
-        if not bool(split_mask.any()):
+        split_idx = split_mask.nonzero().view(-1)
+        if split_idx.numel() == 0:
             break
-        keep = ~split_mask
-        done.append((stroke[keep], t0[keep], dt[keep], ctrl[keep]))
-        left, right = split(ctrl[split_mask], 0.5)
-        half = 0.5 * dt[split_mask]
-        st = stroke[split_mask]
-        t0s = t0[split_mask]
+        if depth == MAX_DEPTH:
+            non_simple = _needs_split(ctrl, float("inf"))
+            break
+        if split_idx.numel() < stroke.numel():
+            keep = (~split_mask).nonzero().view(-1)
+            done.append(tuple(x.index_select(0, keep) for x in (stroke, t0, dt, ctrl)))
+        left, right = split(ctrl.index_select(0, split_idx), 0.5)
+        half = 0.5 * dt.index_select(0, split_idx)
+        st = stroke.index_select(0, split_idx)
+        t0s = t0.index_select(0, split_idx)
         stroke = torch.cat((st, st))
         t0 = torch.cat((t0s, t0s + half))
         dt = torch.cat((half, half))
         ctrl = torch.cat((left, right))
+    last = stroke.shape[0]
     done.append((stroke, t0, dt, ctrl))
-    stroke, t0, dt, ctrl = (torch.cat(x) for x in zip(*done, strict=True))
-    return Pieces(stroke, t0, dt, ctrl, _tight(ctrl, reach[stroke]))
+    if len(done) > 1:
+        stroke, t0, dt, ctrl = (torch.cat(x) for x in zip(*done, strict=True))
+    # pieces kept in earlier rounds are simple (or dots); only the last round's may not be
+    flag = torch.zeros(stroke.shape, dtype=torch.bool, device=device)
+    if non_simple is not None:
+        flag[stroke.shape[0] - last :] = non_simple
+    pw = power_coefficients(ctrl)
+    return Pieces(stroke, t0, dt, ctrl, _tight(ctrl, pw, reach.index_select(0, stroke), flag), pw)

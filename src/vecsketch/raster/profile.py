@@ -146,3 +146,55 @@ def coverage_grads(
 def reach(w: torch.Tensor | float) -> torch.Tensor | float:
     """Distance beyond which a stroke of width ``w`` has exactly zero coverage: ``w/2 + R``."""
     return 0.5 * w + FILTER_RADIUS
+
+
+# --- the same profile without tables or branches, for the fast path ------------------------
+#
+# On its lower tail z in [-R, 0] the cumulative distribution is a short sum of truncated powers,
+# K(z) = sum_j s_j (z - b_j)_+^3 / (6 a1 a2 a3), over the four breakpoints b_j < 0 (the others
+# vanish there). The kernel is even, so K(x) = 1/2 + sign(x) (1/2 - K(-|x|)) everywhere, with
+# |x| clamped to R. Only additions, products and clamps: several times faster on CPU than the
+# table lookup above (comparisons, torch.where and gathers cost there what ten multiplications
+# do), exactly 0 and 1 outside the support, and equal to the table to rounding.
+_TAIL_SCALE = 1.0 / (6.0 * math.prod(BOX_WIDTHS))
+_TAIL_BREAKS = tuple(-FILTER_RADIUS + a for a in BOX_WIDTHS)  # the breaks after b_0 = -R
+
+
+def _tail(x: torch.Tensor):
+    """(0.5 - K(-|x|), k(|x|)) for a tensor of arguments x (any shape)."""
+    z = x.abs().clamp_max_(FILTER_RADIUS).neg_()
+    t = z + FILTER_RADIUS
+    pdf = t * t
+    cdf = pdf * t
+    for b in _TAIL_BREAKS:
+        t = (z - b).clamp_min_(0.0)
+        t2 = t * t
+        pdf.sub_(t2)
+        cdf.sub_(t2.mul_(t))
+    return cdf.mul_(-_TAIL_SCALE).add_(0.5), pdf.mul_(3.0 * _TAIL_SCALE)
+
+
+def _both_edges(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    half = 0.5 * w
+    x = torch.empty((2,) + d.shape, dtype=d.dtype, device=d.device)
+    torch.add(d, half, out=x[0])
+    torch.sub(d, half, out=x[1])
+    return x
+
+
+def coverage_fast(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """:func:`coverage` for 1-D ``d`` and ``w`` of the same shape, computed without branches."""
+    x = _both_edges(d, w)
+    c, _ = _tail(x)
+    c.mul_(x.sign())
+    return c[0] - c[1]
+
+
+def coverage_grads_fast(
+    d: torch.Tensor, w: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`coverage_grads` for 1-D ``d`` and ``w`` of the same shape, without branches."""
+    x = _both_edges(d, w)
+    c, k = _tail(x)
+    c.mul_(x.sign())
+    return c[0] - c[1], k[0] - k[1], 0.5 * (k[0] + k[1])
