@@ -96,34 +96,45 @@ _NCOEF = 20
 _SEARCH_SAMPLES = 9
 
 
-def _offset(cf: torch.Tensor, nq: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """(2, C) c(s) - q, from coefficient columns ``cf`` and ``nq`` = -(q - c(0))."""
-    p = torch.addcmul(cf[_B], cf[_A], s)
-    p = torch.addcmul(cf[_C], p, s)
-    return torch.addcmul(nq, p, s)
+class _Rows:
+    """Views of the coefficient rows of a batch of candidates, sliced once (each slice is a
+    Python-level call; the Newton loops would otherwise repeat them every step)."""
+
+    def __init__(self, cf: torch.Tensor, nq: torch.Tensor):
+        self.A, self.B, self.C = cf[_A], cf[_B], cf[_C]
+        self.A3, self.B2, self.A6 = cf[_A3], cf[_B2], cf[_A6]
+        self.nq = nq  # (2, C): -(q - c(0))
 
 
-def _g_h(cf, nq, s):
+def _offset(r: _Rows, s: torch.Tensor) -> torch.Tensor:
+    """(2, C) c(s) - q."""
+    p = torch.addcmul(r.B, r.A, s)
+    p = torch.addcmul(r.C, p, s)
+    return torch.addcmul(r.nq, p, s)
+
+
+def _g_h(r: _Rows, s):
     """Half the first and second derivatives of |c(s) - q|^2: g = (c - q) . c', h = |c'|^2 +
     (c - q) . c''. Returns (g, h), each (C,)."""
-    p = _offset(cf, nq, s)
-    v = torch.addcmul(cf[_C], torch.addcmul(cf[_B2], cf[_A3], s), s)
-    w = torch.addcmul(cf[_B2], cf[_A6], s)
-    g = torch.addcmul(p[0] * v[0], p[1], v[1])
-    h = v[0] * v[0]
-    h.addcmul_(v[1], v[1]).addcmul_(p[0], w[0]).addcmul_(p[1], w[1])
+    p0, p1 = _offset(r, s).unbind(0)
+    v0, v1 = torch.addcmul(r.C, torch.addcmul(r.B2, r.A3, s), s).unbind(0)
+    w0, w1 = torch.addcmul(r.B2, r.A6, s).unbind(0)
+    g = torch.addcmul(p0 * v0, p1, v1)
+    h = v0 * v0
+    h.addcmul_(v1, v1).addcmul_(p0, w0).addcmul_(p1, w1)
     return g, h
 
 
 def _dist2(p: torch.Tensor) -> torch.Tensor:
-    return torch.addcmul(p[0] * p[0], p[1], p[1])
+    p0, p1 = p.unbind(0)
+    return torch.addcmul(p0 * p0, p1, p1)
 
 
-def _bracketed_newton(cf, nq, s, lo, hi, steps: int):
+def _bracketed_newton(r: _Rows, s, lo, hi, steps: int):
     """Safeguarded Newton on g: the bracket [lo, hi] shrinks toward the sign change of g (a
     minimum), and a step that leaves it, or meets non-positive curvature, becomes a bisection."""
     for _ in range(steps):
-        g, h = _g_h(cf, nq, s)
+        g, h = _g_h(r, s)
         up = g > 0
         hi = torch.where(up, s, hi)
         lo = torch.where(up, lo, s)
@@ -134,19 +145,19 @@ def _bracketed_newton(cf, nq, s, lo, hi, steps: int):
     return s
 
 
-def _sampled_search(cf, nq, steps: int):
+def _sampled_search(r: _Rows, steps: int):
     """Global search: the best of evenly spaced samples, then the bracketed Newton between its
     neighbours (which hold a local minimum of the distance, as both are no better)."""
     k = _SEARCH_SAMPLES - 1
-    grid = torch.linspace(0.0, 1.0, k + 1, dtype=cf.dtype, device=cf.device)
-    p = torch.addcmul(cf[_B, :, None], cf[_A, :, None], grid)
-    p = torch.addcmul(cf[_C, :, None], p, grid)
-    p = torch.addcmul(nq[:, :, None], p, grid)  # (2, C, k + 1)
+    grid = torch.linspace(0.0, 1.0, k + 1, dtype=r.A.dtype, device=r.A.device)
+    p = torch.addcmul(r.B[..., None], r.A[..., None], grid)
+    p = torch.addcmul(r.C[..., None], p, grid)
+    p = torch.addcmul(r.nq[..., None], p, grid)  # (2, C, k + 1)
     i = _dist2(p).argmin(1)
-    s = i.to(cf.dtype) / k
+    s = i.to(r.A.dtype) / k
     lo = (s - 1.0 / k).clamp_min_(0.0)
     hi = (s + 1.0 / k).clamp_max_(1.0)
-    return _bracketed_newton(cf, nq, s, lo, hi, steps)
+    return _bracketed_newton(r, s, lo, hi, steps)
 
 
 def _candidates(
@@ -189,30 +200,32 @@ def _candidates(
     # Initial guess: the piece point whose chord projection is the pixel's, sigma(s) = u (two
     # Newton steps on the monotone cubic sigma; this absorbs uneven speed along the piece).
     s = u
+    sa, sb, sc, sa3, sb2 = cf[_SA], cf[_SB], cf[_SC], cf[_SA3], cf[_SB2]
     for _ in range(2):
-        val = torch.addcmul(cf[_SC], torch.addcmul(cf[_SB], cf[_SA], s), s).mul_(s).sub_(u)
-        der = torch.addcmul(cf[_SC], torch.addcmul(cf[_SB2], cf[_SA3], s), s)
+        val = torch.addcmul(sc, torch.addcmul(sb, sa, s), s).mul_(s).sub_(u)
+        der = torch.addcmul(sc, torch.addcmul(sb2, sa3, s), s)
         s = torch.addcdiv(s, val, der.clamp_min_(1e-6), value=-1.0).clamp_(0.0, 1.0)
     # Plain Newton converges in a few steps from there on the usual, convex case. Where the
     # curvature is negative it steps downhill by |h| instead (no branch: torch.where costs here
     # what ten arithmetic operations do).
     tol = 1e-5 if dtype == torch.float32 else 1e-10
+    rows = _Rows(cf, nq)
     for i in range(steps):
-        gd, h = _g_h(cf, nq, s)
+        gd, h = _g_h(rows, s)
         new = torch.addcdiv(s, gd, h.abs().clamp_min(1e-30), value=-1.0).clamp_(0.0, 1.0)
         if i == steps - 1:
             # not converged: concave here, or still moving (an end just reached included)
             unsure = (h <= 0) | ((new - s).abs_() > tol)
         s = new
-    d2 = _dist2(_offset(cf, nq, s))
+    d2 = _dist2(_offset(rows, s))
     # Candidates left unsure, and all those of tight pieces (where a pixel may see two local
     # minima), get the sampled search; the better of the two answers wins.
     sub_mask = unsure | (cf[_TIGHT] > 0.5) if geo.any_tight else unsure
     si = sub_mask.nonzero().view(-1)
     if si.numel():
-        cf_s, nq_s = cf.index_select(1, si), nq.index_select(1, si)
-        ss = _sampled_search(cf_s, nq_s, steps + 2)
-        d2s = _dist2(_offset(cf_s, nq_s, ss))
+        sub = _Rows(cf[: _E1.start].index_select(1, si), nq.index_select(1, si))
+        ss = _sampled_search(sub, steps + 2)
+        d2s = _dist2(_offset(sub, ss))
         old = d2.index_select(0, si)
         better = d2s < old
         s.index_copy_(0, si, torch.where(better, ss, s.index_select(0, si)))
@@ -227,8 +240,8 @@ def _candidates(
     use0 = d2_0 < d2
     use1 = d2_1 < torch.minimum(d2, d2_0)
     s = torch.where(use1, 1.0, torch.where(use0, 0.0, s))
-    p = _offset(cf, nq, s)
-    return flat, piece, s, p[0], p[1], best.sqrt_()
+    px, py = _offset(rows, s).unbind(0)
+    return flat, piece, s, px, py, best.sqrt_()
 
 
 def _all_candidates(geo, bins, height, width, want_point=True):
