@@ -21,6 +21,8 @@ import torch
 from vecsketch.raster.pieces import Pieces
 
 TILE = 4
+TILE_BITS = TILE.bit_length() - 1
+assert 1 << TILE_BITS == TILE
 
 
 @dataclass
@@ -79,7 +81,8 @@ def bin_pieces(
     device = pieces.ctrl.device
     tx_count = (width + TILE - 1) // TILE
     ty_count = (height + TILE - 1) // TILE
-    r = reach[pieces.stroke]
+    dtype = pieces.ctrl.dtype
+    r = reach.index_select(0, pieces.stroke)
     lo = pieces.ctrl.amin(1) - r[:, None]
     hi = pieces.ctrl.amax(1) + r[:, None]
     # pixel j is reachable iff its centre j + 0.5 lies in [lo, hi]
@@ -94,34 +97,38 @@ def bin_pieces(
         & (lo[:, 1] <= height - 0.5)
     )
     inside &= (jx1 >= jx0) & (jy1 >= jy0)
-    tx0, ty0 = jx0 // TILE, jy0 // TILE
-    nx = torch.where(inside, jx1 // TILE - tx0 + 1, torch.zeros_like(tx0))
-    ny = torch.where(inside, jy1 // TILE - ty0 + 1, torch.zeros_like(ty0))
+    tx0, ty0 = jx0 >> TILE_BITS, jy0 >> TILE_BITS  # shifts: int64 // is slow on CPU
+    nx = ((jx1 >> TILE_BITS) - tx0 + 1) * inside
+    ny = ((jy1 >> TILE_BITS) - ty0 + 1) * inside
     count = nx * ny
     piece = torch.repeat_interleave(torch.arange(len(pieces), device=device), count)
-    k = torch.arange(piece.shape[0], device=device) - torch.repeat_interleave(
-        torch.cumsum(count, 0) - count, count
-    )
-    nxp = nx[piece]
-    tx = tx0[piece] + k % nxp
-    ty = ty0[piece] + k // nxp
-    # drop tiles the piece cannot reach: distance from the tile centre to the chord is too large
+    # per-piece columns gathered once per entry: chord start and vector, 1/|e|^2, the reach
+    # test's limit (reach + hull deviation + the tile's half diagonal), tile range, sort key base
     a, e, ee, dev = chord_geometry(pieces.ctrl)
-    c = torch.stack(((tx.to(a.dtype) + 0.5) * TILE, (ty.to(a.dtype) + 0.5) * TILE), -1)
-    ap, ep = a[piece], e[piece]
-    eep = ee[piece]
-    u = (((c - ap) * ep).sum(-1) / torch.where(eep > 0, eep, torch.ones_like(eep))).clamp(0, 1)
-    dist = (c - ap - u[:, None] * ep).norm(dim=-1)
-    keep = dist <= r[piece] + dev[piece] + (TILE - 1) * math.sqrt(0.5) + 1e-3
-    piece, tx, ty = piece[keep], tx[keep], ty[keep]
-
-    stroke = pieces.stroke[piece]
-    b = stroke // num_strokes
-    n = stroke % num_strokes
-    tile_id = (b * ty_count + ty) * tx_count + tx
-    key = tile_id * num_strokes + n
+    inv = torch.where(ee > 0, 1.0 / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee))
+    lim = r + dev + ((TILE - 1) * math.sqrt(0.5) + 1e-3)
+    fcols = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
+    stroke = pieces.stroke
+    key_base = (stroke // num_strokes) * (ty_count * tx_count * num_strokes) + stroke % num_strokes
+    icols = torch.stack((tx0, ty0, nx, torch.cumsum(count, 0) - count, key_base), 1)
+    fe = fcols.index_select(0, piece)
+    ie = icols.index_select(0, piece)
+    # the k-th tile of a piece's box, row-major: floor((k + 1/2) / nx) in float64 (exact here)
+    k = torch.arange(piece.shape[0], device=device) - ie[:, 3]
+    row = ((k.double() + 0.5) / ie[:, 2].double()).floor_().long()
+    tx = ie[:, 0] + (k - row * ie[:, 2])
+    ty = ie[:, 1] + row
+    # drop tiles the piece cannot reach: distance from the tile centre to the chord is too large
+    cx = (tx.to(dtype) + 0.5).mul_(TILE).sub_(fe[:, 0])
+    cy = (ty.to(dtype) + 0.5).mul_(TILE).sub_(fe[:, 1])
+    u = torch.addcmul(cx * fe[:, 2], cy, fe[:, 3]).mul_(fe[:, 4]).clamp_(0.0, 1.0)
+    dx = torch.addcmul(cx, u, fe[:, 2], value=-1.0)
+    dy = torch.addcmul(cy, u, fe[:, 3], value=-1.0)
+    keep = (torch.addcmul(dx * dx, dy, dy) <= fe[:, 5]).nonzero().view(-1)
+    piece = piece.index_select(0, keep)
+    key = (ty * tx_count + tx).mul_(num_strokes).add_(ie[:, 4]).index_select(0, keep)
     key, order = torch.sort(key)
-    piece = piece[order]
+    piece = piece.index_select(0, order)
     pair_key, entry_pair = torch.unique_consecutive(key, return_inverse=True)
     pair_tile_id = pair_key // num_strokes
     pair_b = pair_tile_id // (ty_count * tx_count)
