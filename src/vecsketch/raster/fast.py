@@ -34,6 +34,8 @@ from vecsketch.raster.profile import FILTER_RADIUS, coverage_fast, coverage_grad
 #: Newton iterations per candidate pixel (from the chord projection, on a simple piece), by dtype:
 #: enough to converge to rounding error (the tests compare against the float64 reference).
 NEWTON_STEPS = {torch.float32: 3, torch.float64: 6}
+#: Bracketed Newton steps after the sampled search (from the best of 9 samples), by dtype.
+SEARCH_STEPS = {torch.float32: 4, torch.float64: 8}
 #: Entries processed at once (x 64 pixels): bounds transient memory.
 CHUNK_ENTRIES = 1 << 14
 _PIX = TILE * TILE
@@ -223,7 +225,7 @@ def _candidates(
     si = sub_mask.nonzero().view(-1)
     if si.numel():
         sub = _Rows(cf[: _E1.start].index_select(1, si), nq.index_select(1, si))
-        ss = _sampled_search(sub, steps + 2)
+        ss = _sampled_search(sub, SEARCH_STEPS[dtype])
         d2s = _dist2(_offset(sub, ss))
         old = d2.index_select(0, si)
         better = d2s < old
