@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from vecsketch.bezier import power_coefficients, split, subcurve
+from vecsketch.bezier import power_coefficients, subcurve
 
 #: Target piece length (control-polygon length, pixels) of the initial uniform split.
 PIECE_LENGTH = 8.0
@@ -26,6 +26,7 @@ MAX_INITIAL_PIECES = 64
 #: Rounds of halving non-simple pieces (a cusp ends in pieces 2^-10 of the stroke).
 MAX_DEPTH = 10
 _COS_45 = 0.7071067811865476
+_FEW = 16  # pieces left to split below which a round halves twice
 
 
 @dataclass
@@ -69,6 +70,17 @@ def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
     in_cone = (dots >= _COS_45 * hn * en[:, None]) | (hn <= 1e-12 * scale[:, None])
     simple = in_cone.all(-1) & (en > 0)
     return ~degenerate & (~simple | (poly > max_len))
+
+
+def _halves(ctrl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """De Casteljau halving of (M, 4, 2) pieces by whole-slab midpoints: fewer calls than
+    :func:`vecsketch.bezier.split`, and elementwise, so a frame renders the same in any batch."""
+    m1 = (ctrl[:, :-1] + ctrl[:, 1:]).mul_(0.5)  # p01, p12, p23
+    m2 = (m1[:, :-1] + m1[:, 1:]).mul_(0.5)  # p012, p123
+    m3 = (m2[:, :1] + m2[:, 1:]).mul_(0.5)  # the midpoint
+    left = torch.cat((ctrl[:, :1], m1[:, :1], m2[:, :1], m3), 1)
+    right = torch.cat((m3, m2[:, 1:], m1[:, 2:], ctrl[:, 3:]), 1)
+    return left, right
 
 
 def _tight(
@@ -124,9 +136,8 @@ def make_pieces(
     ctrl = subcurve(points.index_select(0, stroke), t0, t0 + dt)
     done: list[tuple[torch.Tensor, ...]] = []
     non_simple = None  # of the last round's pieces, when the rounds ran out
-    for depth in range(MAX_DEPTH + 1):
-        if stroke.numel() == 0:
-            break
+    depth = 0
+    while stroke.numel():
         split_mask = _needs_split(ctrl, 2.0 * piece_length)
         split_idx = split_mask.nonzero().view(-1)
         if split_idx.numel() == 0:
@@ -137,14 +148,20 @@ def make_pieces(
         if split_idx.numel() < stroke.numel():
             keep = (~split_mask).nonzero().view(-1)
             done.append(tuple(x.index_select(0, keep) for x in (stroke, t0, dt, ctrl)))
-        left, right = split(ctrl.index_select(0, split_idx), 0.5)
-        half = 0.5 * dt.index_select(0, split_idx)
-        st = stroke.index_select(0, split_idx)
-        t0s = t0.index_select(0, split_idx)
-        stroke = torch.cat((st, st))
-        t0 = torch.cat((t0s, t0s + half))
-        dt = torch.cat((half, half))
-        ctrl = torch.cat((left, right))
+        ctrl = ctrl.index_select(0, split_idx)
+        stroke = stroke.index_select(0, split_idx)
+        t0 = t0.index_select(0, split_idx)
+        dt = dt.index_select(0, split_idx)
+        # The last few stubborn pieces (cusps) are halved twice per round: rounds, not pieces,
+        # are what costs here.
+        for _ in range(2 if split_idx.numel() <= _FEW and depth + 2 <= MAX_DEPTH else 1):
+            left, right = _halves(ctrl)
+            dt = 0.5 * dt
+            stroke = torch.cat((stroke, stroke))
+            t0 = torch.cat((t0, t0 + dt))
+            dt = torch.cat((dt, dt))
+            ctrl = torch.cat((left, right))
+            depth += 1
     last = stroke.shape[0]
     done.append((stroke, t0, dt, ctrl))
     if len(done) > 1:
