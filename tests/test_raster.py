@@ -346,12 +346,18 @@ def test_forward_saves_nothing_per_pixel_and_stroke():
     P = (torch.rand(1, N, 4, 2, generator=g) * H).requires_grad_()
     out = render_strokes(P, 1.5, height=H, width=H)
     ctx = out.grad_fn
-    kept = sum(t.numel() * t.element_size() for t in ctx.saved_tensors)
-    for obj in (ctx.bins, ctx.pieces):
-        kept += sum(v.numel() * v.element_size() for v in vars(obj).values() if torch.is_tensor(v))
+    kept_tensors = list(ctx.saved_tensors)
+    for obj in (ctx.bins, ctx.pieces, ctx.geo, ctx.pix):
+        kept_tensors += [v for v in vars(obj).values() if torch.is_tensor(v)]
+    # count each storage once (geo shares the pieces' columns)
+    kept = sum({t.data_ptr(): t.numel() * t.element_size() for t in kept_tensors}.values())
     dense = N * H * H * 4  # one float per pixel and stroke
-    # ~13x less here (300 long strokes, 16 layers per tile on average); per pixel it would be >= 1x
-    assert kept < dense / 10, (kept, dense)
+    # ~7x less here (300 long strokes, 16 layers per tile on average); per pixel and stroke it
+    # would be >= 1x. Per-piece and per-pair tables and O(image) pixel indices are all it keeps:
+    # no tensor is as long as the (pair, pixel) slots the search runs over.
+    assert kept < dense / 5, (kept, dense)
+    slots = ctx.bins.num_pairs * 16
+    assert max(t.numel() for t in kept_tensors if t.dim()) < slots / 1.5, slots
 
 
 def _err(call, exc, match):

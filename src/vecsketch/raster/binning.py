@@ -33,11 +33,11 @@ class Bins:
     pair_stroke: (P,) flattened stroke index of each pair; pair_tile: (P,) index into the active
         tiles; pair_rank: (P,) depth of the pair within its tile (0 = composited first).
     tile_batch, tile_y0, tile_x0: (A,) frame and pixel origin of each active tile.
-    rank_order: (P,) pairs sorted by rank; rank_offsets: (K + 1,) python ints delimiting each rank.
+    rank_offsets: (K + 1,) python ints delimiting each rank.
 
-    Tiles are numbered by decreasing depth and pairs rank-major (``rank_order`` is the identity):
-    the pairs of rank r are ``rank_offsets[r]:rank_offsets[r + 1]`` and lie, in that order, in
-    tiles ``0 .. rank_offsets[r + 1] - rank_offsets[r] - 1``.
+    Tiles are numbered by decreasing depth and pairs rank-major: the pairs of rank r are
+    ``rank_offsets[r]:rank_offsets[r + 1]`` and lie, in that order, in tiles
+    ``0 .. rank_offsets[r + 1] - rank_offsets[r] - 1``.
     """
 
     entry_piece: torch.Tensor
@@ -48,7 +48,6 @@ class Bins:
     tile_batch: torch.Tensor
     tile_y0: torch.Tensor
     tile_x0: torch.Tensor
-    rank_order: torch.Tensor
     rank_offsets: list[int]
 
     @property
@@ -160,7 +159,6 @@ def bin_pieces(
     rem = tile_ids % (ty_count * tx_count)
     tile_y0 = (rem // tx_count) * TILE
     tile_x0 = (rem % tx_count) * TILE
-    rank_order = torch.arange(perm.shape[0], device=device)
     depth = int(tile_counts.max()) if tile_counts.numel() else 0
     rank_counts = torch.bincount(pair_rank, minlength=depth)
     offsets = [0] + torch.cumsum(rank_counts, 0).tolist()
@@ -173,6 +171,5 @@ def bin_pieces(
         tile_batch=tile_b,
         tile_y0=tile_y0,
         tile_x0=tile_x0,
-        rank_order=rank_order,
         rank_offsets=offsets,
     )

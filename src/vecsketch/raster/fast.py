@@ -383,6 +383,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         ctx.bins = bins
         ctx.pieces = pieces
         ctx.geo = geo  # per piece, like pieces: recomputing it costs more than keeping it
+        ctx.pix = pix  # per active-tile pixel: O(image), not O(pixels x strokes)
         ctx.shape = (B, N, height, width)
         ctx.bg_kind = "image" if bg_image is not None else "color"
         ctx.save_for_backward(points, widths, colors, bg_color if bg_image is None else bg_image)
@@ -420,7 +421,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         cov = cov.view(P, _PIX)
         alpha = cov * opacity
 
-        pix = _TilePixels(bins, height, width)
+        pix: _TilePixels = ctx.pix
         grad_out = grad_out.contiguous()
         G = pix.gather(grad_out)  # (A, 64, 3)
         off = bins.rank_offsets

@@ -45,16 +45,13 @@ class Pieces:
     dt: torch.Tensor
     ctrl: torch.Tensor
     tight: torch.Tensor
-    pw: torch.Tensor | None = None  # (M, 4, 2) power coefficients, if already computed
 
     def __len__(self) -> int:
         return self.stroke.shape[0]
 
     def power(self) -> torch.Tensor:
         """(M, 4, 2) local power-basis coefficients (a, b, c, d) in s."""
-        if self.pw is None:
-            self.pw = power_coefficients(self.ctrl)
-        return self.pw
+        return power_coefficients(self.ctrl)
 
 
 def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
@@ -171,4 +168,4 @@ def make_pieces(
     if non_simple is not None:
         flag[stroke.shape[0] - last :] = non_simple
     pw = power_coefficients(ctrl)
-    return Pieces(stroke, t0, dt, ctrl, _tight(ctrl, pw, reach.index_select(0, stroke), flag), pw)
+    return Pieces(stroke, t0, dt, ctrl, _tight(ctrl, pw, reach.index_select(0, stroke), flag))
