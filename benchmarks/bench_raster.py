@@ -213,7 +213,7 @@ def main():
     ap.add_argument("--threads", nargs="*", default=["1"],
                     help="settings THREADS[:PASSIVE|ACTIVE] (OpenMP wait policy), each in its own process")  # fmt: skip
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--quick", action="store_true", help="3 repeats, no reference renderer")
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--reference-limit", type=float, default=1e6,
@@ -270,14 +270,14 @@ def main():
             r["peak_mb"] = mem[row_key(r)]
         all_results[label] = res
         print(f"{'frames':>6} {'strokes':>7} {'size':>5} {'kind':>5} | {'fwd ms':>8} {'fwd+bwd ms':>10} "
-              f"{'peak MB':>8} | {'vs ref':>8} {'vs DiffVG 2x2':>13} {'vs prefilt':>10}")  # fmt: skip
+              f"{'(min)':>7} {'peak MB':>8} | {'vs ref':>8} {'vs DiffVG 2x2':>13} {'vs prefilt':>10}")  # fmt: skip
         for r in res:
 
             def fmt(k, r=r):
                 return f"{r[k]:.0f}x" if k in r else "-"
 
             print(f"{r['frames']:>6} {r['strokes']:>7} {r['size']:>5} {r['kind']:>5} | {r['fwd_ms']:>8.1f} "
-                  f"{r['fwd_bwd_ms']:>10.1f} {r['peak_mb']:>8.1f} | {fmt('speedup_vs_reference'):>8} "
+                  f"{r['fwd_bwd_ms']:>10.1f} {r['fwd_bwd_min_ms']:>7.1f} {r['peak_mb']:>8.1f} | {fmt('speedup_vs_reference'):>8} "
                   f"{fmt('speedup_vs_diffvg_2x2'):>13} {fmt('speedup_vs_diffvg_prefilter'):>10}")  # fmt: skip
         for line in targets(res):
             print("  " + line)
