@@ -1,4 +1,4 @@
-"""Tile binning: which pieces can touch which 8x8 pixel tiles, in compositing order.
+"""Tile binning: which pieces can touch which 4x4 pixel tiles, in compositing order.
 
 Each piece's bounding box, grown by its stroke's reach (half width + filter radius), selects the
 tiles it may touch; tiles whose centre is farther from the piece's chord than the reach plus the

@@ -2,16 +2,17 @@
 
 Forward, for all strokes of all frames at once:
 
-1. split strokes into simple pieces (:mod:`vecsketch.raster.pieces`) and bin them into 8x8 tiles
+1. split strokes into simple pieces (:mod:`vecsketch.raster.pieces`) and bin them into 4x4 tiles
    in compositing order (:mod:`vecsketch.raster.binning`);
-2. for every (tile, piece) entry, test its 64 pixels against the piece's chord (exact culling:
+2. for every (tile, piece) entry, test its 16 pixels against the piece's chord (exact culling:
    a pixel farther than reach + hull deviation cannot be touched) and keep the survivors;
 3. for each survivor, find the closest point on the piece by Newton's method from the chord
    projection (a few steps suffice on a simple piece) and its distance;
 4. per (tile, stroke) pair and pixel, keep the smallest distance over the stroke's pieces, turn it
    into coverage (:mod:`vecsketch.raster.profile`) and alpha;
 5. composite the layers of every tile with "over", looping over *depth* (the most strokes that
-   share one tile), each step handling every tile of every frame that has a layer at that depth.
+   share one tile), each step handling, as one slice, every tile of every frame that has a layer
+   at that depth.
 
 Backward recomputes steps 2-4 (the forward keeps only per-piece and per-pair data, never per
 pixel), re-runs the depth loop to get each layer's backdrop (the composite beneath it) and its
@@ -36,7 +37,7 @@ from vecsketch.raster.profile import FILTER_RADIUS, coverage_fast, coverage_grad
 NEWTON_STEPS = {torch.float32: 3, torch.float64: 6}
 #: Bracketed Newton steps after the sampled search (from the best of 9 samples), by dtype.
 SEARCH_STEPS = {torch.float32: 4, torch.float64: 8}
-#: Entries processed at once (x 64 pixels): bounds transient memory.
+#: Entries processed at once (x 16 pixels): bounds transient memory.
 CHUNK_ENTRIES = 1 << 14
 _PIX = TILE * TILE
 _PIX_BITS = _PIX.bit_length() - 1
@@ -263,8 +264,8 @@ def _all_candidates(geo, bins, height, width, want_point=True):
 class _TilePixels:
     """Where the active tiles' pixels are in the (B, C, H, W) images.
 
-    ``index`` (3, A * 64) flat indices of channels 0, 1, 2 into a contiguous (B, 3, H, W) image
-    for the valid pixels, ``valid`` (A * 64,) bool or None when every tile pixel is inside.
+    ``index`` (3, A * 16) flat indices of channels 0, 1, 2 into a contiguous (B, 3, H, W) image
+    for the valid pixels, ``valid`` (A * 16,) bool or None when every tile pixel is inside.
     """
 
     def __init__(self, bins: Bins, height: int, width: int):
@@ -287,7 +288,7 @@ class _TilePixels:
         self.count = bins.num_tiles * _PIX
 
     def gather(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) contiguous -> (A, 64, 3) values at the tile pixels (0 outside the image)."""
+        """(B, 3, H, W) contiguous -> (A, 16, 3) values at the tile pixels (0 outside the image)."""
         vals = image.reshape(-1).index_select(0, self.index.reshape(-1)).view(3, -1).t()
         if self.valid is not None:
             full = vals.new_zeros((self.count, 3))
@@ -296,7 +297,7 @@ class _TilePixels:
         return vals.reshape(-1, _PIX, 3)
 
     def scatter(self, image: torch.Tensor, values: torch.Tensor) -> None:
-        """Write (A, 64, 3) ``values`` into the contiguous (B, 3, H, W) ``image`` in place."""
+        """Write (A, 16, 3) ``values`` into the contiguous (B, 3, H, W) ``image`` in place."""
         v = values.reshape(-1, 3)
         if self.valid is not None:
             v = v[self.valid]
@@ -423,7 +424,7 @@ class RenderStrokesFunction(torch.autograd.Function):
 
         pix: _TilePixels = ctx.pix
         grad_out = grad_out.contiguous()
-        G = pix.gather(grad_out)  # (A, 64, 3)
+        G = pix.gather(grad_out)  # (A, 16, 3)
         off = bins.rank_offsets
         # Transmittance above every layer: the depth loop run backwards (rank r's pairs are the
         # block off[r]:off[r + 1], over tiles 0 .. A_r - 1).
