@@ -348,7 +348,8 @@ def test_forward_saves_nothing_per_pixel_and_stroke():
     ctx = out.grad_fn
     kept_tensors = list(ctx.saved_tensors)
     for obj in (ctx.bins, ctx.pieces, ctx.geo, ctx.pix):
-        kept_tensors += [v for v in vars(obj).values() if torch.is_tensor(v)]
+        for v in vars(obj).values():
+            kept_tensors += [x for x in (v if isinstance(v, tuple) else (v,)) if torch.is_tensor(x)]
     # count each storage once (geo shares the pieces' columns)
     kept = sum({t.data_ptr(): t.numel() * t.element_size() for t in kept_tensors}.values())
     dense = N * H * H * 4  # one float per pixel and stroke

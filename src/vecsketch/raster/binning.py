@@ -59,20 +59,6 @@ class Bins:
         return self.tile_batch.shape[0]
 
 
-def chord_geometry(ctrl: torch.Tensor):
-    """Chord start (M, 2), chord vector (M, 2), its squared length (M,), and the hull's largest
-    distance from the chord segment (M,): every point of the piece lies within that distance."""
-    a = ctrl[:, 0]
-    e = ctrl[:, 3] - a
-    ee = (e * e).sum(-1)
-    safe = torch.where(ee > 0, ee, torch.ones_like(ee))
-    rel = ctrl[:, 1:3] - a[:, None]  # (M, 2, 2)
-    u = ((rel * e[:, None]).sum(-1) / safe[:, None]).clamp(0.0, 1.0)
-    off = rel - u[..., None] * e[:, None]
-    dev = off.norm(dim=-1).amax(-1)
-    return a, e, ee, dev
-
-
 def bin_pieces(
     pieces: Pieces, reach: torch.Tensor, num_strokes: int, batch: int, height: int, width: int
 ) -> Bins:
@@ -103,7 +89,7 @@ def bin_pieces(
     piece = torch.repeat_interleave(torch.arange(len(pieces), device=device), count)
     # per-piece columns gathered once per entry: chord start and vector, 1/|e|^2, the reach
     # test's limit (reach + hull deviation + the tile's half diagonal), tile range, sort key base
-    a, e, ee, dev = chord_geometry(pieces.ctrl)
+    a, e, ee, dev = pieces.chord()
     inv = torch.where(ee > 0, 1.0 / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee))
     lim = r + dev + ((TILE - 1) * math.sqrt(0.5) + 1e-3)
     fcols = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)

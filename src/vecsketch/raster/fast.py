@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from vecsketch.raster.binning import TILE, Bins, bin_pieces, chord_geometry
+from vecsketch.raster.binning import TILE, Bins, bin_pieces
 from vecsketch.raster.pieces import Pieces, make_pieces
 from vecsketch.raster.profile import FILTER_RADIUS, coverage_fast, coverage_grads_fast
 
@@ -36,7 +36,7 @@ from vecsketch.raster.profile import FILTER_RADIUS, coverage_fast, coverage_grad
 #: enough to converge to rounding error (the tests compare against the float64 reference).
 NEWTON_STEPS = {torch.float32: 3, torch.float64: 6}
 #: Bracketed Newton steps after the sampled search (from the best of 9 samples), by dtype.
-SEARCH_STEPS = {torch.float32: 4, torch.float64: 8}
+SEARCH_STEPS = {torch.float32: 3, torch.float64: 8}
 #: Entries processed at once (x 16 pixels): bounds transient memory.
 CHUNK_ENTRIES = 1 << 14
 _PIX = TILE * TILE
@@ -67,7 +67,7 @@ class _Geometry:
     """
 
     def __init__(self, pieces: Pieces, reach: torch.Tensor):
-        a, e, ee, dev = chord_geometry(pieces.ctrl)
+        a, e, ee, dev = pieces.chord()
         inv = torch.where(
             ee > 0, 1.0 / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee)
         )
@@ -179,7 +179,7 @@ def _candidates(
     E = pc.shape[0]
     tile = bins.pair_tile.index_select(0, bins.entry_pair[e0:e1])
     ch = geo.chord.index_select(0, pc)
-    # chord test on the tile's pixels: exact culling (see binning.chord_geometry)
+    # chord test on the tile's pixels: exact culling (see pieces.chord_geometry)
     buf = torch.empty((3, E, _PIX), dtype=dtype, device=device)  # u, rx, ry: q - c(0)
     ox = bins.tile_x0.index_select(0, tile).to(dtype).sub_(ch[:, 0])
     oy = bins.tile_y0.index_select(0, tile).to(dtype).sub_(ch[:, 1])

@@ -13,7 +13,7 @@ vectorised over all pieces of all strokes of all frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -45,13 +45,35 @@ class Pieces:
     dt: torch.Tensor
     ctrl: torch.Tensor
     tight: torch.Tensor
+    _chord: tuple[torch.Tensor, ...] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return self.stroke.shape[0]
 
+    def chord(self) -> tuple[torch.Tensor, ...]:
+        """Chord start (M, 2), chord vector (M, 2), its squared length (M,) and the hull's largest
+        distance from the chord (M,), computed once (binning and the search both need them)."""
+        if self._chord is None:
+            self._chord = chord_geometry(self.ctrl)
+        return self._chord
+
     def power(self) -> torch.Tensor:
         """(M, 4, 2) local power-basis coefficients (a, b, c, d) in s."""
         return power_coefficients(self.ctrl)
+
+
+def chord_geometry(ctrl: torch.Tensor):
+    """Chord start (M, 2), chord vector (M, 2), its squared length (M,), and the hull's largest
+    distance from the chord segment (M,): every point of the piece lies within that distance."""
+    a = ctrl[:, 0]
+    e = ctrl[:, 3] - a
+    ee = (e * e).sum(-1)
+    safe = torch.where(ee > 0, ee, torch.ones_like(ee))
+    rel = ctrl[:, 1:3] - a[:, None]  # (M, 2, 2)
+    u = ((rel * e[:, None]).sum(-1) / safe[:, None]).clamp(0.0, 1.0)
+    off = rel - u[..., None] * e[:, None]
+    dev = off.norm(dim=-1).amax(-1)
+    return a, e, ee, dev
 
 
 def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
