@@ -81,7 +81,12 @@ class _Geometry:
         cols = (A, B, C, 3.0 * A, 2.0 * B, 6.0 * A, A + B + C)
         self.coef = torch.cat(
             [x.t() for x in cols]
-            + [sig.t(), (3.0 * sig[:, 0:1]).t(), (2.0 * sig[:, 1:2]).t(), pieces.tight[None].to(A.dtype)]
+            + [
+                sig.t(),
+                (3.0 * sig[:, 0:1]).t(),
+                (2.0 * sig[:, 1:2]).t(),
+                pieces.tight[None].to(A.dtype),
+            ]
         ).contiguous()  # (_NCOEF, M)
         self.t0 = pieces.t0
         self.dt = pieces.dt
@@ -191,7 +196,9 @@ def _candidates(
     dy = torch.addcmul(ry, u, ey, value=-1.0)
     keep = torch.addcmul(dx * dx, dy, dy) <= ch[:, 5:6]
     if width % TILE or height % TILE:
-        keep &= (ox[:, None] + ch[:, 0:1] + offx < width) & (oy[:, None] + ch[:, 1:2] + offy < height)
+        keep &= (ox[:, None] + ch[:, 0:1] + offx < width) & (
+            oy[:, None] + ch[:, 1:2] + offy < height
+        )
     idx = keep.view(-1).nonzero().view(-1)
     entry = idx >> _PIX_BITS  # shifts: int64 // and % cost 20x more on CPU
     flat = (bins.entry_pair[e0:e1] << _PIX_BITS).index_select(0, entry).add_(idx & (_PIX - 1))
@@ -395,7 +402,6 @@ class RenderStrokesFunction(torch.autograd.Function):
     def backward(ctx, grad_out):
         points, widths, colors, bg = ctx.saved_tensors
         bins: Bins = ctx.bins
-        pieces: Pieces = ctx.pieces
         B, N, height, width = ctx.shape
         S = B * N
         dtype, device = points.dtype, points.device
