@@ -267,6 +267,47 @@ def test_never_nan(kind, seed):
     assert (img >= -1e-12).all() and (img <= 1 + 1e-12).all()
 
 
+@given(w=st.floats(0.0, 8.0), dtype=st.sampled_from([torch.float32, F64]))
+def test_branch_free_coverage_matches_the_table(w, dtype):
+    """The fast path's truncated-power profile against the table-based one the reference uses."""
+    from vecsketch.raster.profile import coverage_fast, coverage_grads, coverage_grads_fast
+
+    d = torch.linspace(0.0, w / 2 + 2 * FILTER_RADIUS, 4001, dtype=F64)
+    wt = torch.full_like(d, w)
+    want = coverage_grads(d, wt)
+    got = coverage_grads_fast(d.to(dtype), wt.to(dtype))
+    tol = 1e-13 if dtype == F64 else 2e-6  # float32: rounding of d +- w/2 and of the cubes
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a.double(), b, atol=tol, rtol=0)
+    torch.testing.assert_close(coverage_fast(d.to(dtype), wt.to(dtype)), got[0], atol=0, rtol=0)
+    # exactly zero beyond the support, exactly one well inside a wide stroke, never negative
+    assert (got[0][d > w / 2 + FILTER_RADIUS] == 0).all()
+    if w / 2 > FILTER_RADIUS:
+        assert (got[0][d <= w / 2 - FILTER_RADIUS] == 1).all()
+    assert (got[0] >= 0).all() and (got[0] <= 1).all()
+
+
+def test_winner_keys_match_the_two_pass_selection():
+    """The float32 packed-key selection of each pixel's nearest piece equals the float64-style
+    two-pass one, ties (equal distances) going to the first candidate."""
+    from vecsketch.raster.fast import _winners
+
+    g = torch.Generator().manual_seed(3)
+    C, size = 5000, 700
+    flat = torch.randint(0, size, (C,), generator=g)
+    d = torch.randint(0, 40, (C,), generator=g).float() / 8  # many exact ties
+    reach = torch.full((C,), 3.0)
+    packed = _winners(flat, d, reach, size)
+    two_pass = _winners(flat, d.double(), reach.double(), size)
+    assert packed.numel() > 100
+    torch.testing.assert_close(packed, two_pass, atol=0, rtol=0)
+    # every selected candidate is the first nearest one of its slot, within reach
+    for i in packed[:50].tolist():
+        same = (flat == flat[i]).nonzero().view(-1)
+        best = same[d[same] == d[same].min()][0]
+        assert i == best.item() and d[i] < 3.0
+
+
 def test_fast_distance_search_is_exact_on_tight_tiny_strokes():
     """Internal check of the per-pixel closest-point search on knots smaller than their width."""
     from vecsketch.raster.binning import bin_pieces

@@ -130,7 +130,8 @@ def coverage(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         tensor([1.0000, 0.5000, 0.0000])
     """
     half = 0.5 * w
-    return kernel_cdf(d + half) - kernel_cdf(d - half)
+    # clamp: in float32 the difference of two nearly equal values may round a hair below 0
+    return (kernel_cdf(d + half) - kernel_cdf(d - half)).clamp(0.0, 1.0)
 
 
 def coverage_grads(
@@ -140,7 +141,7 @@ def coverage_grads(
     half = 0.5 * w
     cp, kp = _cdf_pdf(d + half, want_pdf=True)
     cm, km = _cdf_pdf(d - half, want_pdf=True)
-    return cp - cm, kp - km, 0.5 * (kp + km)
+    return (cp - cm).clamp(0.0, 1.0), kp - km, 0.5 * (kp + km)
 
 
 def reach(w: torch.Tensor | float) -> torch.Tensor | float:
@@ -187,7 +188,8 @@ def coverage_fast(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     x = _both_edges(d, w)
     c, _ = _tail(x)
     c.mul_(x.sign())
-    return c[0] - c[1]
+    # the difference of two nearly equal values may round a hair below 0 (float32, thin strokes)
+    return (c[0] - c[1]).clamp_(0.0, 1.0)
 
 
 def coverage_grads_fast(
@@ -197,4 +199,4 @@ def coverage_grads_fast(
     x = _both_edges(d, w)
     c, k = _tail(x)
     c.mul_(x.sign())
-    return c[0] - c[1], k[0] - k[1], 0.5 * (k[0] + k[1])
+    return (c[0] - c[1]).clamp_(0.0, 1.0), k[0] - k[1], 0.5 * (k[0] + k[1])
