@@ -388,10 +388,10 @@ def test_forward_saves_nothing_per_pixel_and_stroke():
     out = render_strokes(P, 1.5, height=H, width=H)
     ctx = out.grad_fn
     kept_tensors = list(ctx.saved_tensors)
-    for obj in (ctx.bins, ctx.pieces, ctx.geo, ctx.pix):
+    for obj in (ctx.bins, ctx.geo, ctx.pix):
         for v in vars(obj).values():
             kept_tensors += [x for x in (v if isinstance(v, tuple) else (v,)) if torch.is_tensor(x)]
-    # count each storage once (geo shares the pieces' columns)
+    # count each storage once (views of one tensor are one)
     kept = sum({t.data_ptr(): t.numel() * t.element_size() for t in kept_tensors}.values())
     dense = N * H * H * 4  # one float per pixel and stroke
     # ~7x less here (300 long strokes, 16 layers per tile on average); per pixel and stroke it

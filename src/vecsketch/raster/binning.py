@@ -89,10 +89,7 @@ def bin_pieces(
     piece = torch.repeat_interleave(torch.arange(len(pieces), device=device), count)
     # per-piece columns gathered once per entry: chord start and vector, 1/|e|^2, the reach
     # test's limit (reach + hull deviation + the tile's half diagonal), tile range, sort key base
-    a, e, ee, dev = pieces.chord()
-    inv = torch.where(
-        ee > 0, 1.0 / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee)
-    )
+    a, e, inv, dev = pieces.chord()
     lim = r + dev + ((TILE - 1) * math.sqrt(0.5) + 1e-3)
     fcols = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
     stroke = pieces.stroke

@@ -67,10 +67,7 @@ class _Geometry:
     """
 
     def __init__(self, pieces: Pieces, reach: torch.Tensor):
-        a, e, ee, dev = pieces.chord()
-        inv = torch.where(
-            ee > 0, 1.0 / torch.where(ee > 0, ee, torch.ones_like(ee)), torch.zeros_like(ee)
-        )
+        a, e, inv, dev = pieces.chord()
         lim = reach[pieces.stroke] + dev + 1e-4
         self.chord = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
         pw = pieces.power()  # (M, 4, 2): a, b, c, d
@@ -91,7 +88,6 @@ class _Geometry:
         self.t0 = pieces.t0
         self.dt = pieces.dt
         self.stroke = pieces.stroke
-        self.tight = pieces.tight
         self.any_tight = bool(pieces.tight.any())
 
 
@@ -389,8 +385,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         _composite_forward(bins, alpha, col[ps, :3], state)
         pix.scatter(out, state)
         ctx.bins = bins
-        ctx.pieces = pieces
-        ctx.geo = geo  # per piece, like pieces: recomputing it costs more than keeping it
+        ctx.geo = geo  # per piece: recomputing it costs more than keeping it
         ctx.pix = pix  # per active-tile pixel: O(image), not O(pixels x strokes)
         ctx.shape = (B, N, height, width)
         ctx.bg_kind = "image" if bg_image is not None else "color"

@@ -51,8 +51,8 @@ class Pieces:
         return self.stroke.shape[0]
 
     def chord(self) -> tuple[torch.Tensor, ...]:
-        """Chord start (M, 2), chord vector (M, 2), its squared length (M,) and the hull's largest
-        distance from the chord (M,), computed once (binning and the search both need them)."""
+        """:func:`chord_geometry` of the pieces, computed once (binning and the search both
+        need it)."""
         if self._chord is None:
             self._chord = chord_geometry(self.ctrl)
         return self._chord
@@ -63,17 +63,19 @@ class Pieces:
 
 
 def chord_geometry(ctrl: torch.Tensor):
-    """Chord start (M, 2), chord vector (M, 2), its squared length (M,), and the hull's largest
-    distance from the chord segment (M,): every point of the piece lies within that distance."""
+    """Chord start (M, 2), chord vector (M, 2), the inverse of its squared length (M,; 0 for a
+    closed chord), and the hull's largest distance from the chord segment (M,): every point of
+    the piece lies within that distance."""
     a = ctrl[:, 0]
     e = ctrl[:, 3] - a
     ee = (e * e).sum(-1)
     safe = torch.where(ee > 0, ee, torch.ones_like(ee))
+    inv = torch.where(ee > 0, 1.0 / safe, torch.zeros_like(ee))
     rel = ctrl[:, 1:3] - a[:, None]  # (M, 2, 2)
     u = ((rel * e[:, None]).sum(-1) / safe[:, None]).clamp(0.0, 1.0)
     off = rel - u[..., None] * e[:, None]
     dev = off.norm(dim=-1).amax(-1)
-    return a, e, ee, dev
+    return a, e, inv, dev
 
 
 def _needs_split(ctrl: torch.Tensor, max_len: float) -> torch.Tensor:
