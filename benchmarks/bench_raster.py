@@ -4,6 +4,7 @@
     python benchmarks/bench_raster.py --json out/raster.json
     python benchmarks/bench_raster.py --threads 1 2 2:ACTIVE  # compare thread settings
     python benchmarks/bench_raster.py --quick               # fewer repeats, no reference
+    python benchmarks/bench_raster.py --backends numba torch  # compiled kernels vs tensor path
 
 Rows: 16, 64, 256, 1024 strokes at 224x224 and 512x512, width 1.5, short strokes (each control
 point within +-0.025 of the canvas of the previous one, CLIPasso's initialisation) and long ones
@@ -12,7 +13,11 @@ reference renderer (``render_strokes_reference``) in the same process where it i
 and prints the speed ratio, and compares forward+backward with DiffVG's CPU timings measured on
 this kind of machine (2 cores; quoted in the issue, DiffVG itself needs a C++ build).
 
-Each thread setting runs in its own process, because OpenMP's wait policy is read once at start.
+Each backend (``vecsketch.raster.set_backend``: the compiled numba kernels, the tensor path) and
+thread setting runs in its own process, after one warm-up call (numba compiles on first use and
+caches on disk; that one-time cost is not a call's time). The last lines give each setting's
+time relative to the first, row by row, measured in the same run. A process per setting also
+because OpenMP's wait policy is read once at start.
 Peak memory is the process's resident-set growth during the call, sampled every 0.5 ms (CPU), in a
 separate process with a fixed malloc mmap threshold (so RSS tracks live memory; timing runs
 without it), or ``torch.cuda.max_memory_allocated`` (CUDA).
@@ -129,10 +134,12 @@ def peak_memory(torch, fn, device):
 def worker(args):
     import torch
 
+    import vecsketch.raster as vr
     from vecsketch import render_strokes, render_strokes_reference
 
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
+    vr.set_backend(args.backend)
     device = torch.device(args.device)
     results = []
     for r in rows():
@@ -210,8 +217,11 @@ def main():
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--json", help="write all results to this JSON file")
-    ap.add_argument("--threads", nargs="*", default=["1"],
+    ap.add_argument("--threads", nargs="*", default=["1", "2"],
                     help="settings THREADS[:PASSIVE|ACTIVE] (OpenMP wait policy), each in its own process")  # fmt: skip
+    ap.add_argument("--backends", nargs="*", default=["numba", "torch"],
+                    help="rasterizer backends (vecsketch.raster.set_backend), each in its own process")  # fmt: skip
+    ap.add_argument("--backend", default="auto", help=argparse.SUPPRESS)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--quick", action="store_true", help="3 repeats, no reference renderer")
@@ -231,7 +241,8 @@ def main():
 
     src = str(Path(__file__).resolve().parents[1] / "src")
     all_results = {}
-    for setting in args.threads:
+    settings = [(b, t) for b in args.backends for t in args.threads]
+    for backend, setting in settings:
         threads, policy = parse_setting(setting)
         env = dict(
             os.environ,
@@ -239,12 +250,13 @@ def main():
             PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""),
         )
         cmd = [sys.executable, __file__, "--worker", "--num-threads", str(threads), "--device", args.device,
-               "--repeats", str(args.repeats), "--reference-limit", str(args.reference_limit)]  # fmt: skip
+               "--repeats", str(args.repeats), "--reference-limit", str(args.reference_limit),
+               "--backend", backend]  # fmt: skip
         if args.no_reference:
             cmd.append("--no-reference")
         if args.only:
             cmd += ["--only", *args.only]
-        label = f"{threads} thread{'s' if threads > 1 else ''}, OMP_WAIT_POLICY={policy}"
+        label = f"{backend}, {threads} thread{'s' if threads > 1 else ''}, OMP_WAIT_POLICY={policy}"
         print(f"== {label}", flush=True)
         # Timing with the default allocator; peak memory in a second process with a fixed mmap
         # threshold (large buffers are mapped and unmapped, so RSS tracks live memory), which
@@ -258,7 +270,7 @@ def main():
         for pr in (proc, mproc):
             if pr.returncode:
                 print(pr.stderr, file=sys.stderr)
-                raise SystemExit(f"worker failed for setting {setting}")
+                raise SystemExit(f"worker failed for {label}")
         res = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
         mem = {
             row_key(m): m["peak_mb"]
@@ -287,7 +299,7 @@ def main():
         base = {row_key(r): r["fwd_bwd_ms"] for r in all_results[base_label]}
         for label, res in all_results.items():
             ratios = [r["fwd_bwd_ms"] / base[row_key(r)] for r in res]
-            print(f"  {label:<40} median ratio {statistics.median(ratios):.2f} "
+            print(f"  {label:<48} median ratio {statistics.median(ratios):.2f} "
                   f"(min {min(ratios):.2f}, max {max(ratios):.2f})")  # fmt: skip
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

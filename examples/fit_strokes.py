@@ -2,6 +2,7 @@
 
     python examples/fit_strokes.py --out out/fit            # built-in target, ~10 s on 2 cores
     python examples/fit_strokes.py --target photo.png --strokes 128 --steps 400 --out out/photo
+    python examples/fit_strokes.py --backend torch          # the tensor path instead of numba
 
 Every step renders all strokes with ``vecsketch.render_strokes`` and moves their control points
 down the gradient of a multi-scale image loss (the blur pyramid lets a stroke feel a target edge
@@ -25,6 +26,7 @@ import torch.nn.functional as F  # noqa: E402
 from PIL import Image  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+import vecsketch.raster  # noqa: E402
 from vecsketch import render_strokes, save_svg  # noqa: E402
 
 
@@ -99,7 +101,10 @@ def main(argv: list[str] | None = None) -> Path:
     ap.add_argument("--width", type=float, default=2.5, help="stroke width in pixels")
     ap.add_argument("--lr", type=float, default=0.6, help="Adam step on control points (pixels)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", default="auto", choices=vecsketch.raster.BACKENDS,
+                    help="rasterizer: compiled CPU kernels (numba), tensor path, or auto")  # fmt: skip
     args = ap.parse_args(argv)
+    vecsketch.raster.set_backend(args.backend)
 
     torch.set_num_threads(1)  # small ops: one thread is fastest on 2-vCPU machines (benchmarks/)
     out = Path(args.out)

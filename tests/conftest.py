@@ -34,3 +34,31 @@ def pytest_report_header(config):
     return f"torch {torch.__version__}, threads {torch.get_num_threads()}, " + (
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
     )
+
+
+def _numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+RASTER_BACKENDS = [
+    "torch",
+    pytest.param(
+        "numba",
+        marks=pytest.mark.skipif(not _numba_available(), reason="numba is not installed"),
+    ),
+]
+
+
+@pytest.fixture(scope="module", params=RASTER_BACKENDS)
+def raster_backend(request):
+    """Runs a module's tests once per rasterizer backend (module scope: hypothesis refuses
+    function-scoped fixtures)."""
+    import vecsketch.raster as vr
+
+    previous = vr.set_backend(request.param)
+    yield request.param
+    vr.set_backend(previous)

@@ -13,6 +13,8 @@ from vecsketch.raster import FILTER_RADIUS, coverage
 from vecsketch.raster.profile import BOX_WIDTHS
 
 F64 = torch.float64
+# every test here runs on both backends (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("raster_backend")
 
 
 def random_scene(seed, B=2, N=6, H=23, W=29, dtype=F64, spread=1.2, wmax=4.0):
@@ -380,7 +382,7 @@ def test_one_pixel_canvas_and_odd_sizes():
                                render_strokes_reference(P, 2.0, height=21, width=35), atol=1e-10, rtol=0)  # fmt: skip
 
 
-def test_forward_saves_nothing_per_pixel_and_stroke():
+def test_forward_saves_nothing_per_pixel_and_stroke(raster_backend):
     """What the forward keeps for backward scales with pieces and tile pairs, not pixels x strokes."""
     g = torch.Generator().manual_seed(0)
     N, H = 300, 128
@@ -388,17 +390,24 @@ def test_forward_saves_nothing_per_pixel_and_stroke():
     out = render_strokes(P, 1.5, height=H, width=H)
     ctx = out.grad_fn
     kept_tensors = list(ctx.saved_tensors)
-    for obj in (ctx.bins, ctx.geo, ctx.pix):
-        for v in vars(obj).values():
-            kept_tensors += [x for x in (v if isinstance(v, tuple) else (v,)) if torch.is_tensor(x)]
+    if raster_backend == "numba":
+        # piece table, tile offsets, (tile, piece) entries: numpy arrays
+        kept_tensors += [torch.from_numpy(a) for a in ctx.tables]
+        slots = ctx.tables[3].shape[0] * 16  # the (entry, pixel) candidates the search visits
+    else:
+        for obj in (ctx.bins, ctx.geo, ctx.pix):
+            for v in vars(obj).values():
+                kept_tensors += [
+                    x for x in (v if isinstance(v, tuple) else (v,)) if torch.is_tensor(x)
+                ]
+        slots = ctx.bins.num_pairs * 16  # the (pair, pixel) slots the search runs over
     # count each storage once (views of one tensor are one)
     kept = sum({t.data_ptr(): t.numel() * t.element_size() for t in kept_tensors}.values())
     dense = N * H * H * 4  # one float per pixel and stroke
     # ~7x less here (300 long strokes, 16 layers per tile on average); per pixel and stroke it
     # would be >= 1x. Per-piece and per-pair tables and O(image) pixel indices are all it keeps:
-    # no tensor is as long as the (pair, pixel) slots the search runs over.
+    # no tensor is as long as the candidate slots the search runs over.
     assert kept < dense / 5, (kept, dense)
-    slots = ctx.bins.num_pairs * 16
     assert max(t.numel() for t in kept_tensors if t.dim()) < slots / 1.5, slots
 
 

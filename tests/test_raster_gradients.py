@@ -22,6 +22,8 @@ CURVES = {
     "diagonal_arc": [[15, 25], [30, 60], [60, 80], [85, 80]],
     "slope_half": [[10, 20], [30, 30.2], [60, 45], [90, 60.1]],  # 1:2 slope, the next alias
 }
+# every test here runs on both backends (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("raster_backend")
 
 
 def _cosine(render, name, width):

@@ -2,10 +2,77 @@
 
 from __future__ import annotations
 
+import logging
+import os
+
 import torch
 
 from vecsketch.raster.fast import RenderStrokesFunction
 from vecsketch.raster.inputs import prepare_scene
+
+BACKENDS = ("auto", "numba", "torch")
+_log = logging.getLogger("vecsketch")
+_state = {"backend": os.environ.get("VECSKETCH_RASTER_BACKEND", "auto"), "told": False}
+
+
+def set_backend(name: str) -> str:
+    """Choose how :func:`render_strokes` runs; returns the previous choice.
+
+    - ``"auto"`` (default): the compiled kernels (:mod:`vecsketch.raster.cpu_kernels`) for CPU
+      tensors when numba is installed (``pip install "vecsketch[fast]"``), else the tensor path;
+    - ``"numba"``: the compiled kernels, an error if numba is missing or tensors are not on CPU;
+    - ``"torch"``: the tensor path (:mod:`vecsketch.raster.fast`) everywhere (CUDA always uses it).
+
+    Both compute the same maths (the tests hold each to the reference). The environment
+    variable ``VECSKETCH_RASTER_BACKEND`` sets the initial choice.
+
+    Example:
+        >>> import vecsketch.raster as vr
+        >>> previous = vr.set_backend("torch")
+        >>> vr.get_backend()
+        'torch'
+        >>> _ = vr.set_backend(previous)
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    previous = _state["backend"]
+    _state["backend"] = name
+    return previous
+
+
+def get_backend() -> str:
+    """The current :func:`set_backend` choice."""
+    return _state["backend"]
+
+
+def _function(device: torch.device):
+    choice = _state["backend"]
+    if choice not in BACKENDS:
+        raise ValueError(
+            f"VECSKETCH_RASTER_BACKEND must be one of {BACKENDS}, got {choice!r}"
+        )
+    if choice == "torch" or (choice == "auto" and device.type != "cpu"):
+        return RenderStrokesFunction
+    if device.type != "cpu":
+        raise ValueError(
+            f"backend 'numba' renders CPU tensors only, got points on {device}; "
+            "use set_backend('auto') or 'torch' for this device"
+        )
+    try:
+        from vecsketch.raster.cpu_kernels import CompiledRenderStrokesFunction
+    except ImportError as err:
+        if choice == "numba":
+            raise ImportError(
+                "backend 'numba' needs numba: pip install 'vecsketch[fast]' (or pip install numba)"
+            ) from err
+        return RenderStrokesFunction
+    if not _state["told"]:
+        _state["told"] = True
+        _log.info(
+            "vecsketch: compiling the CPU rasterizer kernels on first use (~40 s once; "
+            "numba caches them on disk)"
+        )
+    return CompiledRenderStrokesFunction
 
 
 def render_strokes(
@@ -31,7 +98,8 @@ def render_strokes(
         (B, 3, H, W), or (3, H, W) for unbatched points; same dtype and device as ``points``.
 
     Strokes follow SVG's model (points within width/2 of the curve, round caps) prefiltered by a
-    fixed 2.15-px kernel (docs/rasterizer.md). Differentiable w.r.t. points, widths, colors and a
+    fixed 2.15-px kernel (docs/rasterizer.md). CPU tensors go through compiled kernels when
+    numba is installed, others through tensor operations (:func:`set_backend`). Differentiable w.r.t. points, widths, colors and a
     tensor background, through a hand-written backward; cost grows with the area the strokes
     touch, not with H x W x N.
 
@@ -47,7 +115,7 @@ def render_strokes(
     if scene.num_strokes == 0:
         out = scene.background_image().clone()
     else:
-        out = RenderStrokesFunction.apply(
+        out = _function(scene.points.device).apply(
             scene.points,
             scene.widths,
             scene.colors,
