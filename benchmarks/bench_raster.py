@@ -5,6 +5,7 @@
     python benchmarks/bench_raster.py --threads 1 2 2:ACTIVE  # compare thread settings
     python benchmarks/bench_raster.py --quick               # fewer repeats, no reference
     python benchmarks/bench_raster.py --backends numba torch  # compiled kernels vs tensor path
+    python benchmarks/bench_raster.py --settings numba:1 numba:2 torch:1  # chosen combinations
 
 Rows: 16, 64, 256, 1024 strokes at 224x224 and 512x512, width 1.5, short strokes (each control
 point within +-0.025 of the canvas of the previous one, CLIPasso's initialisation) and long ones
@@ -221,6 +222,8 @@ def main():
                     help="settings THREADS[:PASSIVE|ACTIVE] (OpenMP wait policy), each in its own process")  # fmt: skip
     ap.add_argument("--backends", nargs="*", default=["numba", "torch"],
                     help="rasterizer backends (vecsketch.raster.set_backend), each in its own process")  # fmt: skip
+    ap.add_argument("--settings", nargs="*",
+                    help="BACKEND:THREADS[:POLICY] combinations instead of --backends x --threads")  # fmt: skip
     ap.add_argument("--backend", default="auto", help=argparse.SUPPRESS)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=11)
@@ -242,6 +245,8 @@ def main():
     src = str(Path(__file__).resolve().parents[1] / "src")
     all_results = {}
     settings = [(b, t) for b in args.backends for t in args.threads]
+    if args.settings:
+        settings = [tuple(x.split(":", 1)) for x in args.settings]
     for backend, setting in settings:
         threads, policy = parse_setting(setting)
         env = dict(

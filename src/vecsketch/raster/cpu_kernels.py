@@ -1,9 +1,10 @@
-"""The compiled CPU path: the fast path's maths as numba kernels, one pixel at a time.
+"""The compiled CPU path: the fast path's maths as numba kernels, one 4x4 tile at a time.
 
 On CPU the tensor-at-a-time fast path (:mod:`vecsketch.raster.fast`) spends most of its time in
 the overhead of ~1,000 small tensor calls and in memory traffic between them. Numba compiles
 plain Python loops to machine code at first use (LLVM through pip wheels: no C compiler), so
-here the same steps run as scalar loops that keep everything in registers:
+here the same steps run as loops over tiles, entries and pixels that keep everything in
+registers and caches (the search over a tile's 16 pixels in SIMD lanes):
 
 1. ``_split_strokes``: per stroke, the uniform split by control-polygon length and the halving of
    non-simple pieces (same tests as :mod:`vecsketch.raster.pieces`), emitting each piece's
@@ -31,10 +32,11 @@ import torch
 from numba import njit, prange
 from torch.autograd.function import once_differentiable
 
+from vecsketch.raster.binning import TILE
 from vecsketch.raster.pieces import MAX_DEPTH, MAX_INITIAL_PIECES, PIECE_LENGTH
 from vecsketch.raster.profile import BOX_WIDTHS, FILTER_RADIUS
 
-TILE = 4
+assert TILE == 4  # the kernels address a tile's pixel i as (i & 3, i >> 2)
 _COS_45 = 0.7071067811865476
 _R = FILTER_RADIUS
 _TAIL_SCALE = 1.0 / (6.0 * math.prod(BOX_WIDTHS))
