@@ -69,7 +69,7 @@ def _function(device: torch.device):
     if not _state["told"]:
         _state["told"] = True
         _log.info(
-            "vecsketch: compiling the CPU rasterizer kernels on first use (~40 s once; "
+            "vecsketch: compiling the CPU rasterizer kernels on first use (about a minute, once; "
             "numba caches them on disk)"
         )
     return CompiledRenderStrokesFunction
