@@ -65,12 +65,15 @@ def _function(device: torch.device):
             raise ImportError(
                 "backend 'numba' needs numba: pip install 'vecsketch[fast]' (or pip install numba)"
             ) from err
+        if not _state["told"]:
+            _state["told"] = True
+            _log.info("vecsketch: rasterizing on the tensor path (numba unavailable: %s)", err)
         return RenderStrokesFunction
     if not _state["told"]:
         _state["told"] = True
         _log.info(
-            "vecsketch: compiling the CPU rasterizer kernels on first use (about a minute, once; "
-            "numba caches them on disk)"
+            "vecsketch: rasterizing with the compiled CPU kernels; the first render after an "
+            "install or upgrade compiles them (about a minute), later ones load numba's cache"
         )
     return CompiledRenderStrokesFunction
 
