@@ -33,6 +33,7 @@ from numba import njit, prange
 from torch.autograd.function import once_differentiable
 
 from vecsketch.raster.binning import TILE
+from vecsketch.raster.fast import background_canvas
 from vecsketch.raster.pieces import MAX_DEPTH, MAX_INITIAL_PIECES, PIECE_LENGTH
 from vecsketch.raster.profile import BOX_WIDTHS, FILTER_RADIUS
 
@@ -766,10 +767,7 @@ class CompiledRenderStrokesFunction(torch.autograd.Function):
         reach = 0.5 * w + FILTER_RADIUS
         geo, stroke = _split_strokes(pts, reach)
         tile_start, entry = _bin_pieces(geo, stroke, reach, N, B, height, width)
-        if bg_image is not None:
-            out = bg_image.detach().contiguous().clone()
-        else:
-            out = bg_color.detach().view(1, 3, 1, 1).expand(B, 3, height, width).contiguous()
+        out = background_canvas(bg_color, bg_image, B, height, width)
         tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
         _forward(geo, stroke, tile_start, entry, w, col, reach, out.numpy(), tx, ty)
         ctx.tables = (geo, stroke, tile_start, entry)

@@ -321,6 +321,14 @@ def _composite_forward(bins: Bins, alpha: torch.Tensor, rgb: torch.Tensor, state
     return state
 
 
+def background_canvas(bg_color, bg_image, batch: int, height: int, width: int) -> torch.Tensor:
+    """A new contiguous (B, 3, H, W) image holding the background (``bg_image`` if given, else
+    ``bg_color`` (3,) everywhere): the output both backends composite into."""
+    if bg_image is not None:
+        return bg_image.contiguous().clone()
+    return bg_color.view(1, 3, 1, 1).expand(batch, 3, height, width).contiguous()
+
+
 def _background_state(bins, pix, bg_color, bg_image):
     if bg_image is not None:
         return pix.gather(bg_image)
@@ -378,9 +386,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         pix = _TilePixels(bins, height, width)
         if bg_image is not None:
             bg_image = bg_image.contiguous()
-            out = bg_image.clone()
-        else:
-            out = bg_color.view(1, 3, 1, 1).expand(B, 3, height, width).contiguous()
+        out = background_canvas(bg_color, bg_image, B, height, width)
         state = _background_state(bins, pix, bg_color, bg_image)
         _composite_forward(bins, alpha, col[ps, :3], state)
         pix.scatter(out, state)
