@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from vecsketch._checks import describe, require_float, require_tensor
+from vecsketch.atomic import atomic_target
 from vecsketch.video import Clip
 
 METHODS = ("dis", "farneback")
@@ -197,8 +198,6 @@ def compute_flow(
     fm = consistency_mask(fwd, bwd, threshold)
     bm = consistency_mask(bwd, fwd, threshold)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + f".tmp{os.getpid()}.npz")
-        np.savez(tmp, f=fwd.numpy(), b=bwd.numpy(), fm=fm.numpy(), bm=bm.numpy())
-        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+        with atomic_target(path) as tmp:  # a concurrent reader never sees half a file
+            np.savez(tmp, f=fwd.numpy(), b=bwd.numpy(), fm=fm.numpy(), bm=bm.numpy())
     return FlowField(fwd, bwd, fm, bm)

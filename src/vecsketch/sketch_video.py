@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from vecsketch._checks import require_float, require_positive_int, require_tensor
+from vecsketch.atomic import atomic_target
 from vecsketch.raster import render_strokes
 
 __all__ = ["SketchVideo"]
@@ -133,24 +134,22 @@ class SketchVideo:
     def save(self, path: str | os.PathLike) -> Path:
         """Save losslessly: ``.npz`` (binary arrays) or ``.json`` (exact float repr)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix not in (".npz", ".json"):
+            raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
         header = dict(format=_FORMAT, version=_VERSION, height=self.height, width=self.width,
                       fps=self.fps, meta=self.meta, dtype=str(self.points.dtype).split(".")[-1])  # fmt: skip
-        tmp = path.with_name(path.name + ".tmp")
-        if path.suffix == ".npz":
-            with open(tmp, "wb") as f:
-                np.savez(f, points=self.points.detach().cpu().numpy(),
-                         widths=self.widths.detach().cpu().numpy(),
-                         colors=self.colors.detach().cpu().numpy(),
-                         header=np.array(json.dumps(header)))  # fmt: skip
-        elif path.suffix == ".json":
-            doc = dict(header, points=self.points.detach().cpu().double().tolist(),
-                       widths=self.widths.detach().cpu().double().tolist(),
-                       colors=self.colors.detach().cpu().double().tolist())  # fmt: skip
-            tmp.write_text(json.dumps(doc))  # Python's float repr round-trips exactly
-        else:
-            raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
-        os.replace(tmp, path)
+        with atomic_target(path) as tmp:
+            if path.suffix == ".npz":
+                with open(tmp, "wb") as f:
+                    np.savez(f, points=self.points.detach().cpu().numpy(),
+                             widths=self.widths.detach().cpu().numpy(),
+                             colors=self.colors.detach().cpu().numpy(),
+                             header=np.array(json.dumps(header)))  # fmt: skip
+            else:
+                doc = dict(header, points=self.points.detach().cpu().double().tolist(),
+                           widths=self.widths.detach().cpu().double().tolist(),
+                           colors=self.colors.detach().cpu().double().tolist())  # fmt: skip
+                tmp.write_text(json.dumps(doc))  # Python's float repr round-trips exactly
         return path
 
     @classmethod

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import torch
 
 from vecsketch._checks import require_positive_int
+from vecsketch.atomic import write_text_atomic
 from vecsketch.raster.inputs import prepare_scene
 
 __all__ = ["save_svg", "load_svg", "svg_string", "SvgStrokes"]
@@ -122,12 +123,7 @@ def save_svg(
         True
     """
     text = svg_string(points, widths, colors, height=height, width=width, background=background)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, text)
 
 
 # ----------------------------------------------------------------------------------- reading

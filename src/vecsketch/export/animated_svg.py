@@ -24,7 +24,7 @@ import os
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-from vecsketch.export.atomic import write_text_atomic
+from vecsketch.atomic import write_text_atomic
 from vecsketch.export.fills import get_fills, require_video
 from vecsketch.export.svg_attrs import digits_for, fill_attributes, fmt, path_data, rgb
 from vecsketch.sketch_video import SketchVideo

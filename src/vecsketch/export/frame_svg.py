@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from vecsketch._checks import describe
-from vecsketch.export.atomic import write_text_atomic
+from vecsketch.atomic import write_text_atomic
 from vecsketch.export.fills import get_fills, require_video
 from vecsketch.export.svg_attrs import digits_for, fill_attributes
 from vecsketch.sketch_video import SketchVideo

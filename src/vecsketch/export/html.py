@@ -16,7 +16,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from vecsketch._checks import describe
-from vecsketch.export.atomic import write_text_atomic
+from vecsketch.atomic import write_text_atomic
 
 __all__ = ["html_page"]
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from vecsketch._checks import describe, require_float
-from vecsketch.export.atomic import atomic_target
+from vecsketch.atomic import atomic_target
 from vecsketch.export.frame_svg import frame_names
 from vecsketch.export.render import render
 from vecsketch.sketch_video import SketchVideo

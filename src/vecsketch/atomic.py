@@ -1,0 +1,131 @@
+"""Atomic file writes: the one way vecsketch writes a file.
+
+Every file is written under a temporary name in the target's folder, flushed to disk (fsync) and
+renamed into place, so an interruption (Ctrl-C, ``kill -9``, a full disk) never leaves a
+zero-byte or shortened file under the final name: a reader sees the old file or the complete new
+one. The temporary file is removed when the write fails. A killed process cannot remove its own
+temporary file; :func:`clean_stale_temporaries` removes such leftovers, and the commands call it
+on their output folders before writing.
+
+    with atomic_target("out/frame.png") as tmp:      # any writer that takes a path
+        cv2.imwrite(str(tmp), image)
+    write_text_atomic("out/page.html", html)
+    write_bytes_atomic("out/data.bin", payload)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+__all__ = [
+    "TEMP_MARKER",
+    "atomic_target",
+    "write_text_atomic",
+    "write_bytes_atomic",
+    "clean_stale_temporaries",
+]
+
+#: Part of every temporary name: ``.{stem}.vstmp{pid}{suffix}`` (the suffix stays last because
+#: some writers, OpenCV and Pillow among them, choose the format from it).
+TEMP_MARKER = ".vstmp"
+
+
+def _temporary_name(path: Path) -> Path:
+    return path.with_name(f".{path.stem}{TEMP_MARKER}{os.getpid()}{path.suffix}")
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(folder: Path) -> None:
+    # The rename itself is made durable by syncing the folder (not possible on every platform).
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_target(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path to write to; on success it replaces ``path``.
+
+    The parent folders are created. The temporary file lies in ``path``'s folder (a rename is
+    atomic only within one file system) and keeps ``path``'s suffix. After the block it is
+    fsynced and renamed over ``path``; on an exception it is removed and ``path`` is untouched.
+    A block that writes nothing to the temporary path raises ``FileNotFoundError``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary_name(path)
+    try:
+        yield tmp
+        if not tmp.is_file():
+            raise FileNotFoundError(f"nothing was written for {path} (expected {tmp.name})")
+        _fsync_file(tmp)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    path = Path(path)
+    with atomic_target(path) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
+    return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def clean_stale_temporaries(folder: str | os.PathLike, *, recursive: bool = True) -> list[Path]:
+    """Remove temporary files that killed writers left in ``folder``; returns what was removed.
+
+    Only names made by :func:`atomic_target` whose writing process no longer runs are removed,
+    so a concurrent writer's file is left alone.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    pattern = f".*{TEMP_MARKER}*"
+    for p in folder.rglob(pattern) if recursive else folder.glob(pattern):
+        pid_text = p.name.split(TEMP_MARKER, 1)[1]
+        digits = "".join(ch for ch in pid_text[: len(pid_text) - len(p.suffix)] if ch.isdigit())
+        if not digits or not p.is_file():
+            continue
+        if _process_alive(int(digits)):  # our own or a concurrent writer's
+            continue
+        try:
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    return True
