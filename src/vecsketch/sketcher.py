@@ -1,13 +1,19 @@
 """``VideoSketcher``: the paper's pipeline composed from the library's parts (no maths of its own).
 
     atlas   = fit_atlas(clip)                                  (or one you trained)
-    init    = cross_frame_init(frames, N) -> warmup(..., atlas.map_foreground)
+    motion  = motion_from_flow(compute_flow(clip), masks)      (forward-backward checked flow)
+    init    = cross_frame_init(frames, N) -> track_strokes(motion) -> warmup(atlas.map_foreground)
     widths  = stroke_widths(points, w)                          (the width rule)
-    points  = argmin  w_sem * L_semantic + w_cons * L_consistency   (Adam on positions only)
-    refine  = argmin  L_consistency                             (optional, reference: 500 steps)
+    points  = argmin  sum_k w_k L_k                             (Adam on positions only)
+              L_k: semantic (CLIP, or the edge fallback), consistency (atlas), motion (flow chain),
+                   region (ink on the object), shape (stroke prior), extra terms
+    refine  = argmin  the point-only terms                      (optional, reference: 500 steps)
 
-With ``frame_wise=True`` it is the per-frame baseline instead: no atlas, every frame initialised
-independently, consistency weight 0 ("frame-wise CLIPasso").
+Every term is a :class:`~vecsketch.losses.SketchLoss`, summed by one
+:class:`~vecsketch.losses.CombinedLoss` and called with one
+:class:`~vecsketch.losses.LossContext` per step. With ``frame_wise=True`` it is the per-frame
+baseline instead: no atlas, no motion, every frame initialised independently, no temporal terms
+("frame-wise CLIPasso"; the per-frame terms - semantic, region, shape - are the same).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import dataclasses
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,32 +33,54 @@ import torch
 
 from vecsketch._checks import describe, require_positive_int
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.interrupt import InterruptFlag
 from vecsketch.raster import render_strokes
 from vecsketch.sketch_video import SketchVideo
 
 __all__ = ["SketchConfig", "VideoSketcher", "StepInfo"]
+
+_DTYPES = ("float32", "float64")
 
 
 @dataclass
 class SketchConfig:
     """Every setting of :class:`VideoSketcher` (plain values: it is saved in checkpoints).
 
+    These are the defaults of the library and of the ``vecsketch`` command alike.
+
     Strokes and optimisation:
         num_strokes: N strokes per frame (the same index is the same stroke in every frame).
         steps: Adam steps of the main phase (reference code: 1201).
-        refine_steps: steps of consistency-only refinement afterwards (reference code: 500).
+        refine_steps: steps of point-only refinement afterwards (reference code: 500).
         warmup_steps: warm-up steps of the propagated strokes through the atlas (paper: 300).
         width: base stroke width in pixels (w); per-frame widths follow the width rule.
         width_rule: apply sc_t = (sum D^t / max_i sum D^i)^(1/gamma) (False: constant width).
         gamma, width_method: the width rule's exponent and "paper" | "reference" variant.
-        w_semantic, w_consistency: loss weights (paper: 200 and 3).
         lr: Adam learning rate on the control points, pixels per step (paper: 1.0).
         frames_per_step: frames rendered and compared per step (None = all; reference: 22/49).
+            The one knob for it: the sketcher picks the frames and hands the semantic loss
+            exactly those.
+        frames_per_chunk: evaluate a step's frames in chunks of this many, with a backward per
+            chunk (gradients accumulate on the points; the result equals the unchunked step):
+            peak memory then follows the chunk, not the step. None: one chunk.
         init_step: random-walk step of the initial control points, fraction of the canvas.
         temperature: softmax temperature of the point sampling (CLIPasso: 0.3).
-        frame_wise: the per-frame baseline (no atlas, independent init, no consistency).
+        track_init: propagate the sampled strokes to every frame along the optical flow before
+            the warm-up (:func:`~vecsketch.init.track_strokes`); False: the paper's copies.
+        frame_wise: the per-frame baseline (no atlas, independent init, no temporal terms).
         mask_targets: with masks, compare against frames whitened outside the mask (the paper's
             preprocessing: only the object is sketched).
+    Loss weights (0 switches a term off; it then costs nothing):
+        w_semantic: the semantic term; None: the loss's own tuned weight (200 for CLIP, the
+            paper's; :attr:`EdgeStructureLoss.default_weight` for the weights-free fallback).
+        w_consistency: atlas consistency (paper: 3).
+        w_motion: flow-chain consistency between neighbouring frames
+            (:class:`~vecsketch.losses.MotionConsistencyLoss`), per pixel of disagreement.
+        w_region: ink off the object (:class:`~vecsketch.losses.ObjectRegionLoss`), per pixel
+            beyond ``region_margin``; uses the masks, else the atlas alpha.
+        region_margin: pixels past the object's silhouette that are free.
+        w_shape: the stroke-shape prior (:class:`~vecsketch.losses.StrokeShapeLoss`).
+        flow_method: optical flow for the motion term and the tracking ("dis" | "farneback").
     Semantic loss:
         clip_weights: CLIP weights file for the semantic loss; None looks in
             ``$VECSKETCH_CLIP_WEIGHTS`` / ``~/.cache/clip`` and otherwise falls back to the
@@ -60,14 +89,16 @@ class SketchConfig:
         semantic_options: keyword arguments of the semantic loss.
     Atlas (when ``fit`` is not given one):
         atlas_preset: "default" (CPU minutes) or "nla".
-        atlas_steps, atlas_seconds: training budget (whichever ends first).
+        atlas_steps: training steps (a step count, so the same settings give the same result).
+        atlas_seconds: optional time budget as well (whichever ends first; a time limit makes
+            the result depend on the machine's speed).
     Run:
         seed, device ("cpu" | "cuda"), dtype ("float32" | "float64"),
         checkpoint_every: steps between checkpoints (with a checkpoint folder),
         progress: tqdm bars.
     """
 
-    num_strokes: int = 32
+    num_strokes: int = 64
     steps: int = 300
     refine_steps: int = 0
     warmup_steps: int = 300
@@ -75,20 +106,27 @@ class SketchConfig:
     width_rule: bool = True
     gamma: float = 3.0
     width_method: str = "paper"
-    w_semantic: float = 200.0
+    w_semantic: float | None = None
     w_consistency: float = 3.0
+    w_motion: float = 0.05
+    w_region: float = 0.05
+    region_margin: float = 2.0
+    w_shape: float = 0.0
     lr: float = 1.0
     frames_per_step: int | None = 4
+    frames_per_chunk: int | None = None
     init_step: float = 0.025
     temperature: float = 0.3
+    track_init: bool = True
+    flow_method: str = "dis"
     frame_wise: bool = False
     mask_targets: bool = True
     clip_weights: str | None = None
     clip_model: str = "RN101"
     semantic_options: dict[str, Any] = field(default_factory=dict)
     atlas_preset: str = "default"
-    atlas_steps: int | None = None
-    atlas_seconds: float | None = 120.0
+    atlas_steps: int | None = 3000
+    atlas_seconds: float | None = None
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"
@@ -100,36 +138,33 @@ class SketchConfig:
             require_positive_int(name, getattr(self, name))
         for name in ("steps", "refine_steps", "warmup_steps"):
             require_positive_int(name, getattr(self, name), minimum=0)
-        if self.frames_per_step is not None:
-            require_positive_int("frames_per_step", self.frames_per_step)
+        for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
+            if getattr(self, name) is not None:
+                require_positive_int(name, getattr(self, name))
         for name in ("width", "lr", "gamma", "init_step", "temperature"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float))
-                or not math.isfinite(v)
-                or v <= 0
-            ):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        for name in ("w_semantic", "w_consistency"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float))
-                or not math.isfinite(v)
-                or v < 0
-            ):
-                raise ValueError(f"{name} must be a number >= 0, got {v!r}")
+            _require_number(name, getattr(self, name), positive=True)
+        for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin"):
+            _require_number(name, getattr(self, name), positive=False)
+        if self.w_semantic is not None:
+            _require_number("w_semantic", self.w_semantic, positive=False)
         if self.width_method not in ("paper", "reference"):
             raise ValueError(
                 f"width_method must be 'paper' or 'reference', got {self.width_method!r}"
             )
-        if self.dtype not in ("float32", "float64"):
+        if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.atlas_preset not in ("default", "nla"):
             raise ValueError(f"atlas_preset must be 'default' or 'nla', got {self.atlas_preset!r}")
-        if self.atlas_seconds is not None and not self.atlas_seconds > 0:
-            raise ValueError(f"atlas_seconds must be > 0 or None, got {self.atlas_seconds!r}")
+        if self.flow_method not in ("dis", "farneback"):
+            raise ValueError(f"flow_method must be 'dis' or 'farneback', got {self.flow_method!r}")
+        if self.atlas_seconds is not None:
+            _require_number("atlas_seconds", self.atlas_seconds, positive=True)
+        if self.atlas_steps is None and self.atlas_seconds is None:
+            raise ValueError("give the atlas a budget: atlas_steps, atlas_seconds or both")
+        if not isinstance(self.semantic_options, dict):
+            raise TypeError(
+                f"semantic_options must be a dict, got {describe(self.semantic_options)}"
+            )
         try:
             torch.device(self.device)
         except (RuntimeError, TypeError) as exc:
@@ -148,8 +183,27 @@ class SketchConfig:
             raise ValueError(f"unknown SketchConfig fields {unknown}")
         return cls(**dict(d))
 
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """Every field's default value (the CLI takes its defaults from here)."""
+        return cls().to_dict()
+
     def replace(self, **changes: Any) -> SketchConfig:
         return dataclasses.replace(self, **changes)
+
+
+def _require_number(name: str, v: object, *, positive: bool) -> None:
+    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    if not ok or (v <= 0 if positive else v < 0):
+        want = "a positive number" if positive else "a number >= 0"
+        raise ValueError(f"{name} must be {want}, got {v!r}")
+
+
+# Settings that may change between an interrupted run and its resumption: the budgets and how
+# it is shown. clip_weights may change too when the architecture stays (checked separately).
+_RESUMABLE = (
+    "steps", "refine_steps", "checkpoint_every", "progress", "atlas_steps", "atlas_seconds"
+)  # fmt: skip
 
 
 @dataclass
@@ -174,11 +228,12 @@ class VideoSketcher:
     Args:
         config: a :class:`SketchConfig` (default settings if None).
         semantic: a :class:`~vecsketch.losses.SketchLoss` to use as the semantic term instead of
-            the one the config describes.
-        consistency: a loss to use instead of ``ConsistencyLoss(atlas.map_foreground)``; it is
-            called with ``points``.
-        extra_losses: more terms, ``{name: (loss, weight)}``, called with the same context
-            (``points``, ``rendered``, ``targets``, ``frames``, ``widths``, ``step``).
+            the one the config describes (``clip_weights`` is then unused: a warning says so).
+        consistency: a :class:`~vecsketch.losses.SketchLoss` to use instead of the atlas
+            consistency term ``ConsistencyLoss(atlas.map_foreground)``.
+        extra_losses: more terms, ``{name: (loss, weight)}``; every term gets the same
+            :class:`~vecsketch.losses.LossContext` (``points``, ``rendered``, ``targets``,
+            ``frames``, ``widths``, ``step``, ``seeds``, ``generator``).
 
     Example:
         >>> from vecsketch import VideoSketcher, SketchConfig
@@ -198,26 +253,43 @@ class VideoSketcher:
         consistency: torch.nn.Module | None = None,
         extra_losses: Mapping[str, tuple[torch.nn.Module, float]] | None = None,
     ) -> None:
+        from vecsketch.losses import SketchLoss
+
         if config is None:
             config = SketchConfig()
         if not isinstance(config, SketchConfig):
             raise TypeError(f"config must be a SketchConfig, got {describe(config)}")
         self.config = config
+        for name, loss in (("semantic", semantic), ("consistency", consistency)):
+            if loss is not None and not isinstance(loss, SketchLoss):
+                raise TypeError(f"{name} must be a SketchLoss, got {describe(loss)}")
         self._semantic = semantic
         self._consistency = consistency
         self.extra_losses = dict(extra_losses or {})
+        reserved = {"semantic", "consistency", "motion", "region", "shape"}
         for name, item in self.extra_losses.items():
-            if not (isinstance(item, tuple) and len(item) == 2 and callable(item[0])):
+            if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], SketchLoss)):
                 raise TypeError(
-                    f"extra_losses[{name!r}] must be a (loss, weight) pair, got {describe(item)}"
+                    f"extra_losses[{name!r}] must be a (SketchLoss, weight) pair, got "
+                    f"{describe(item)}"
                 )
+            if name in reserved:
+                raise ValueError(f"extra_losses may not use the reserved name {name!r}")
+        if semantic is not None and config.clip_weights is not None:
+            warnings.warn(
+                f"clip_weights={config.clip_weights!r} is ignored: a semantic loss "
+                f"({type(semantic).__name__}) was given to VideoSketcher",
+                UserWarning,
+                stacklevel=2,
+            )
         self.atlas = None
+        self.motion = None
         self.timings: dict[str, float] = {}
         self.history: list[dict[str, float]] = []
 
     # ------------------------------------------------------------------ pieces
 
-    def _device_dtype(self):
+    def _device_dtype(self) -> tuple[torch.device, torch.dtype]:
         return torch.device(self.config.device), getattr(torch, self.config.dtype)
 
     def semantic_loss(self) -> torch.nn.Module:
@@ -226,20 +298,54 @@ class VideoSketcher:
             from vecsketch.losses import semantic_loss
 
             device, _ = self._device_dtype()
+            options = dict(self.config.semantic_options)
+            # The sketcher picks the frames of a step (frames_per_step): the loss uses them all.
+            options.setdefault("frames_per_step", None)
             self._semantic = semantic_loss(
                 self.config.clip_weights,
                 name=self.config.clip_model,
                 device=device,
-                semantic_options=self.config.semantic_options or None,
+                semantic_options=options,
             )
         return self._semantic
+
+    def semantic_weight(self) -> float:
+        """``w_semantic``, or the semantic loss's tuned ``default_weight`` when it is None."""
+        c = self.config
+        loss = self.semantic_loss()
+        tuned = getattr(loss, "default_weight", None)
+        if c.w_semantic is not None:
+            from vecsketch.losses import SemanticLoss
+
+            if c.w_semantic == SemanticLoss.default_weight and not isinstance(loss, SemanticLoss):
+                warnings.warn(
+                    f"w_semantic={c.w_semantic:g} is the weight tuned for the CLIP loss, but the "
+                    f"semantic term is {type(loss).__name__}"
+                    + (f" (its tuned weight is {tuned:g}; w_semantic=None uses it)" if tuned else ""),
+                    UserWarning,
+                    stacklevel=3,
+                )
+            return float(c.w_semantic)
+        if tuned is None:
+            from vecsketch.losses import SemanticLoss
+
+            warnings.warn(
+                f"the semantic loss {type(loss).__name__} has no default_weight, so it gets "
+                f"w_semantic={SemanticLoss.default_weight:g}, the weight tuned for the CLIP loss; "
+                "set SketchConfig.w_semantic (or the loss's default_weight)",
+                UserWarning,
+                stacklevel=3,
+            )
+            return float(SemanticLoss.default_weight)
+        return float(tuned)
 
     def _train_atlas(self, clip, checkpoint_dir: Path | None, resume: bool):
         from vecsketch.atlas import AtlasConfig, LayeredAtlas, fit_atlas
 
+        device, dtype = self._device_dtype()
         path = checkpoint_dir / "atlas.pt" if checkpoint_dir else None
         if path is not None and resume and path.is_file():
-            return LayeredAtlas.load(path, map_location=self.config.device)
+            return LayeredAtlas.load(path, map_location=device)
         cfg = AtlasConfig.from_preset(self.config.atlas_preset, seed=self.config.seed)
         atlas = fit_atlas(
             clip,
@@ -249,13 +355,51 @@ class VideoSketcher:
             progress=self.config.progress,
             checkpoint_dir=(checkpoint_dir / "atlas_training") if checkpoint_dir else None,
             resume=resume,
+            dtype=dtype,
+            device=device,
         )
         if path is not None:
             atlas.save(path)
         return atlas
 
-    def _initialise(self, frames, masks, atlas, generator):
-        from vecsketch.init import cross_frame_init, framewise_init, stroke_widths, warmup
+    def motion_of(self, clip):
+        """The clip's motion for the motion term and the tracking: forward-backward checked
+        optical flow (``config.flow_method``, cached on disk), extended from the masks."""
+        from vecsketch.flow import compute_flow
+        from vecsketch.metrics.motion import motion_from_flow
+
+        device, dtype = self._device_dtype()
+        flow = compute_flow(clip, method=self.config.flow_method)
+        masks = clip.masks.cpu() if clip.masks is not None else None
+        m = motion_from_flow(flow, masks)
+        return dataclasses.replace(
+            m,
+            backward=m.backward.to(device, dtype),
+            backward_valid=m.backward_valid.to(device),
+            forward=m.forward.to(device, dtype),
+            forward_valid=m.forward_valid.to(device),
+            masks=None if m.masks is None else m.masks.to(device),
+        )
+
+    def _region_masks(self, clip, atlas) -> torch.Tensor | None:
+        """(T, 1, H, W) bool region of the object: the masks, else the atlas alpha > 0.5."""
+        if clip.masks is not None:
+            return clip.masks
+        if atlas is None or not hasattr(atlas, "alpha"):
+            return None
+        from vecsketch.losses.region import region_from_alpha
+
+        alpha = torch.stack([atlas.alpha(t) for t in range(len(clip))])
+        return region_from_alpha(alpha)
+
+    def _initialise(self, frames, masks, atlas, motion, generator):
+        from vecsketch.init import (
+            cross_frame_init,
+            framewise_init,
+            stroke_widths,
+            track_strokes,
+            warmup,
+        )
 
         c = self.config
         kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step)
@@ -264,6 +408,8 @@ class VideoSketcher:
             source = None
         else:
             src, src_frames, points = cross_frame_init(frames, c.num_strokes, **kw)
+            if motion is not None:
+                points, _ = track_strokes(src, src_frames, motion)
             if c.warmup_steps > 0:
                 points = warmup(points, atlas.map_foreground, src, src_frames, steps=c.warmup_steps,
                                 progress=c.progress)  # fmt: skip
@@ -277,6 +423,37 @@ class VideoSketcher:
                 points.shape[:2], float(c.width), dtype=points.dtype, device=points.device
             )
         return points.detach(), widths.detach(), source
+
+    def _losses(self, clip, atlas, motion, region):
+        """name -> (loss, weight) of every term with a non-zero weight."""
+        from vecsketch.losses import (
+            ConsistencyLoss,
+            MotionConsistencyLoss,
+            ObjectRegionLoss,
+            StrokeShapeLoss,
+        )
+
+        c = self.config
+        terms: dict[str, tuple[torch.nn.Module, float]] = {}
+        if c.w_semantic is None or c.w_semantic > 0:
+            w = self.semantic_weight()
+            if w > 0:
+                terms["semantic"] = (self.semantic_loss(), w)
+        if not c.frame_wise and c.w_consistency > 0:
+            if self._consistency is not None:
+                terms["consistency"] = (self._consistency, c.w_consistency)
+            else:
+                terms["consistency"] = (ConsistencyLoss(atlas.map_foreground), c.w_consistency)
+        if not c.frame_wise and c.w_motion > 0 and motion is not None and len(clip) > 1:
+            terms["motion"] = (MotionConsistencyLoss(motion), c.w_motion)
+        if c.w_region > 0 and region is not None:
+            terms["region"] = (ObjectRegionLoss(region, margin=c.region_margin), c.w_region)
+        if c.w_shape > 0:
+            terms["shape"] = (StrokeShapeLoss(), c.w_shape)
+        for name, (loss, weight) in self.extra_losses.items():
+            if weight:
+                terms[name] = (loss, float(weight))
+        return terms
 
     # ------------------------------------------------------------------ the run
 
@@ -292,8 +469,8 @@ class VideoSketcher:
         """Sketch ``clip`` (a :class:`~vecsketch.video.Clip`).
 
         Args:
-            clip: frames (T, 3, H, W) in [0, 1], masks optional (they focus the stroke sampling
-                and the atlas on the object).
+            clip: frames (T, 3, H, W) in [0, 1], masks optional (they focus the stroke sampling,
+                the atlas and the region term on the object).
             atlas: a trained :class:`~vecsketch.atlas.LayeredAtlas` of this clip; trained here
                 when None (not used with ``frame_wise``).
             checkpoint_dir: folder for ``sketch.pt`` (every ``checkpoint_every`` steps, at the
@@ -303,8 +480,12 @@ class VideoSketcher:
             callback: called with a :class:`StepInfo` after every step.
         Returns:
             a :class:`~vecsketch.SketchVideo` (CPU tensors) whose ``meta`` holds the config,
-            loss history and timings.
+            the loss terms that ran, the loss history and timings.
+
+        Ctrl-C or SIGTERM stop after the current step, save it (with a checkpoint folder) and
+        raise ``KeyboardInterrupt``.
         """
+        from vecsketch.losses import CombinedLoss, LossContext
         from vecsketch.video import Clip
 
         if not isinstance(clip, Clip):
@@ -315,88 +496,88 @@ class VideoSketcher:
         if resume and ckdir is None:
             raise ValueError("resume=True needs a checkpoint_dir")
         ckpt_path = ckdir / "sketch.pt" if ckdir else None
-        frames = clip.frames.to(device=device, dtype=dtype)
-        masks = clip.masks.to(device) if clip.masks is not None else None
+        clip = _clip_on(clip, device, dtype)
+        frames, masks = clip.frames, clip.masks
         T, _, H, W = frames.shape
         targets = frames
         if masks is not None and c.mask_targets:
             m = masks.to(dtype)
             targets = frames * m + (1.0 - m)
-        torch.manual_seed(c.seed)
-        g = torch.Generator(device=device).manual_seed(c.seed)
 
         state = None
         if resume and ckpt_path is not None and ckpt_path.is_file():
-            state = load_checkpoint(ckpt_path, map_location=device)
-            saved = dict(state["config"])
-            # only the budget may change between an interrupted run and its resumption
-            budget = (
-                "steps",
-                "refine_steps",
-                "checkpoint_every",
-                "progress",
-                "atlas_seconds",
-                "atlas_steps",
-            )
-            mismatch = {k for k in saved if k not in budget and saved[k] != getattr(c, k)}
-            if mismatch:
-                raise ValueError(
-                    f"cannot resume from {ckpt_path}: settings changed ({sorted(mismatch)})"
-                )
-            if tuple(state["shape"]) != (T, H, W):
-                raise ValueError(
-                    f"cannot resume from {ckpt_path}: it was made for a {state['shape']} clip"
-                )
+            state = load_checkpoint(ckpt_path, map_location="cpu")
+            self._check_resumable(state, ckpt_path, (T, H, W))
 
         t_start = time.perf_counter()
         if not c.frame_wise:
             if atlas is None:
                 atlas = self._train_atlas(clip, ckdir, resume)
-            atlas = atlas.to(device) if hasattr(atlas, "to") else atlas
             for p in atlas.parameters():
                 p.requires_grad_(False)
             atlas.eval()
         self.atlas = atlas
         self.timings["atlas_seconds"] = time.perf_counter() - t_start
 
+        t0 = time.perf_counter()
+        needs_motion = not c.frame_wise and T > 1 and (c.w_motion > 0 or c.track_init)
+        motion = self.motion_of(clip) if needs_motion else None
+        self.motion = motion
+        self.timings["flow_seconds"] = time.perf_counter() - t0
+
+        # One generator for every draw of the steps (frames, per-image seeds), checkpointed;
+        # the initialisation draws from its own, on the device of the frames it samples.
+        g = torch.Generator().manual_seed(c.seed)
         if state is None:
             t0 = time.perf_counter()
-            points, widths, source = self._initialise(frames, masks, atlas, g)
+            g_init = torch.Generator(device=device).manual_seed(c.seed)
+            points, widths, source = self._initialise(
+                frames, masks, atlas, motion if c.track_init else None, g_init
+            )
             self.timings["init_seconds"] = time.perf_counter() - t0
-            state = dict(config=c.to_dict(), shape=[T, H, W], done={"main": 0, "refine": 0}, points=points.cpu(),
-                         widths=widths.cpu(), optimizer=None, rng=g.get_state(), history=[])  # fmt: skip
+            state = dict(config=c.to_dict(), shape=[T, H, W], done={"main": 0, "refine": 0},
+                         points=points.cpu(), widths=widths.cpu(), optimizer=None,
+                         rng=g.get_state(), history=[])  # fmt: skip
             if source is not None:
                 state["source_points"], state["source_frames"] = source[0].cpu(), source[1].cpu()
-            if ckpt_path is not None:
-                save_checkpoint(ckpt_path, state)
         else:
             g.set_state(state["rng"])
         self.history = list(state["history"])
+
+        terms = self._losses(clip, atlas, motion, self._region_masks(clip, atlas))
+        state["losses"] = {name: dict(loss=type(loss).__qualname__, weight=w)
+                           for name, (loss, w) in terms.items()}  # fmt: skip
+        if ckpt_path is not None and not ckpt_path.is_file():
+            save_checkpoint(ckpt_path, state)
 
         points = state["points"].to(device=device, dtype=dtype).clone().requires_grad_(True)
         widths = state["widths"].to(device=device, dtype=dtype)
         colors = torch.zeros(c.num_strokes, 4, dtype=dtype, device=device)
         colors[:, 3] = 1.0
-        semantic = self.semantic_loss() if c.w_semantic > 0 else None
-        consistency = None
-        if not c.frame_wise and c.w_consistency > 0:
-            if self._consistency is not None:
-                consistency = self._consistency
-            else:
-                from vecsketch.losses import ConsistencyLoss
-
-                consistency = ConsistencyLoss(atlas.map_foreground)
         opt = torch.optim.Adam([points], lr=c.lr)
         if state.get("optimizer") is not None:
             opt.load_state_dict(state["optimizer"])
 
+        frame_terms = {k: v for k, v in terms.items() if _needs_images(v[0])}
+        point_terms = {k: v for k, v in terms.items() if not _needs_images(v[0])}
+        run = _Step(
+            frame_loss=_combined(CombinedLoss, frame_terms),
+            point_loss=_combined(CombinedLoss, point_terms),
+            context=LossContext,
+            targets=targets,
+            widths=widths,
+            colors=colors,
+            frames_per_step=c.frames_per_step,
+            frames_per_chunk=c.frames_per_chunk,
+        )
         # Each phase continues from its own count of finished steps, so a resumed run may also
         # raise either budget.
-        phases = [("main", c.steps), ("refine", c.refine_steps if consistency is not None else 0)]
+        phases = [("main", c.steps, True), ("refine", c.refine_steps if point_terms else 0, False)]
         try:
-            for phase, total in phases:
-                self._run_phase(phase, state["done"][phase], total, points, widths, colors, targets,
-                                semantic, consistency, opt, g, state, ckpt_path, callback)  # fmt: skip
+            with InterruptFlag() as flag:
+                for phase, total, with_frames in phases:
+                    self._run_phase(phase, state["done"][phase], total, with_frames, run, points,
+                                    opt, g, state, ckpt_path, callback, flag)  # fmt: skip
         except KeyboardInterrupt:
             # state holds the last finished step (see _snapshot): save exactly that
             if ckpt_path is not None:
@@ -406,10 +587,40 @@ class VideoSketcher:
             save_checkpoint(ckpt_path, state)
         self.timings["total_seconds"] = time.perf_counter() - t_start
         meta = dict(config=c.to_dict(), history=self.history, timings=dict(self.timings),
-                    source=clip.source, semantic=type(semantic).__name__ if semantic is not None else None)  # fmt: skip
+                    source=clip.source, losses=state["losses"],
+                    semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
         return SketchVideo(
             points.detach().cpu(), widths.cpu(), colors.cpu(), H, W, float(clip.fps), meta
         )
+
+    def _check_resumable(self, state: dict, path: Path, shape: tuple[int, int, int]) -> None:
+        c = self.config
+        if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
+            raise ValueError(f"cannot resume from {path}: it is not a sketch checkpoint")
+        saved = dict(state["config"])
+        now = c.to_dict()
+        mismatch = sorted(
+            k for k in set(saved) | set(now)
+            if k not in _RESUMABLE and k != "clip_weights" and saved.get(k) != now.get(k)
+        )  # fmt: skip
+        if mismatch:
+            raise ValueError(
+                f"cannot resume from {path}: settings changed ({mismatch}); only "
+                f"{list(_RESUMABLE)} (and clip_weights for the same clip_model) may change"
+            )
+        if saved.get("clip_weights") != c.clip_weights:
+            # The atlas and the warm-up do not depend on the weights, only the steps still to
+            # run: a corrected path for the same architecture continues the run.
+            warnings.warn(
+                f"resuming with clip_weights={c.clip_weights!r} (the run started with "
+                f"{saved.get('clip_weights')!r}); the architecture is the same "
+                f"({c.clip_model}), so the remaining steps use the new weights",
+                UserWarning,
+                stacklevel=3,
+            )
+        if tuple(state.get("shape", ())) != shape:
+            raise ValueError(f"cannot resume from {path}: it was made for a {state.get('shape')} "
+                             f"clip, this one is {list(shape)}")  # fmt: skip
 
     def _snapshot(self, state, phase, step, points, opt, g):
         """Record a finished step in ``state`` (copies: a later interruption cannot corrupt it)."""
@@ -418,13 +629,11 @@ class VideoSketcher:
                      optimizer=copy.deepcopy(opt.state_dict()), rng=g.get_state(),
                      history=list(self.history))  # fmt: skip
 
-    def _run_phase(self, phase, first, total, points, widths, colors, frames, semantic, consistency,
-                   opt, g, state, ckpt_path, callback):  # fmt: skip
+    def _run_phase(self, phase, first, total, with_frames, run, points, opt, g, state, ckpt_path,
+                   callback, flag):  # fmt: skip
         c = self.config
-        T, _, H, W = frames.shape
         if first >= total:
             return
-        use_semantic = phase == "main" and semantic is not None
         bar = None
         if c.progress:
             from tqdm.auto import tqdm
@@ -432,61 +641,17 @@ class VideoSketcher:
             bar = tqdm(
                 total=total, initial=first, desc=f"sketch ({phase})", unit="step", leave=False
             )
+        H, W = run.targets.shape[2], run.targets.shape[3]
         clamp_lo = torch.tensor([-0.1 * W, -0.1 * H], dtype=points.dtype, device=points.device)
         clamp_hi = torch.tensor([1.1 * W, 1.1 * H], dtype=points.dtype, device=points.device)
         for step in range(first, total):
-            timing = dict.fromkeys(_STAGES, 0.0)
-            logs: dict[str, float] = {}
-            loss = points.new_zeros(())
-            rendered = targets = sel = None
-            t0 = time.perf_counter()
-            needs_render = use_semantic or any(
-                "rendered" in getattr(lf, "requires", ("rendered",))
-                for lf, _ in self.extra_losses.values()
-            )
-            if needs_render:
-                k = T if c.frames_per_step is None else min(c.frames_per_step, T)
-                sel = torch.randperm(T, generator=g, device=points.device)[:k].sort().values
-                rendered = render_strokes(points[sel], widths[sel], colors.expand(len(sel), -1, -1),
-                                          height=H, width=W)  # fmt: skip
-                targets = frames[sel]
-            t1 = time.perf_counter()
-            timing["render"] = t1 - t0
-            ctx = dict(
-                points=points,
-                rendered=rendered,
-                targets=targets,
-                frames=sel,
-                widths=widths,
-                step=step,
-            )
-            if use_semantic:
-                v = semantic(**ctx)
-                loss = loss + c.w_semantic * v
-                logs["semantic"] = c.w_semantic * float(v.detach())
-            t2 = time.perf_counter()
-            timing["semantic"] = t2 - t1
-            if consistency is not None:
-                v = consistency(points=points)
-                loss = loss + c.w_consistency * v
-                logs["consistency"] = c.w_consistency * float(v.detach())
-            for name, (lf, weight) in self.extra_losses.items():
-                if weight:
-                    v = lf(**ctx)
-                    loss = loss + weight * v
-                    logs[name] = weight * float(v.detach())
-            t3 = time.perf_counter()
-            timing["consistency"] = t3 - t2
-            logs["total"] = float(loss.detach())
+            opt.zero_grad(set_to_none=True)
+            logs, timing = run(points, step, g, with_frames)
             if not math.isfinite(logs["total"]):
                 raise FloatingPointError(
                     f"the loss became {logs['total']} at {phase} step {step}: {logs}"
                 )
-            opt.zero_grad(set_to_none=True)
-            if loss.requires_grad:
-                loss.backward()
             t4 = time.perf_counter()
-            timing["backward"] = t4 - t3
             opt.step()
             with torch.no_grad():
                 points.copy_(torch.maximum(torch.minimum(points, clamp_hi), clamp_lo))
@@ -501,5 +666,72 @@ class VideoSketcher:
                 save_checkpoint(ckpt_path, state)
             if callback is not None:
                 callback(StepInfo(phase, step, logs, points))
+            if flag.hit:
+                raise KeyboardInterrupt
         if bar is not None:
             bar.close()
+
+
+def _needs_images(loss: torch.nn.Module) -> bool:
+    return bool({"rendered", "targets"} & set(getattr(loss, "requires", ("rendered",))))
+
+
+def _combined(cls, terms: dict):
+    if not terms:
+        return None
+    return cls({k: v[0] for k, v in terms.items()}, {k: v[1] for k, v in terms.items()})
+
+
+def _clip_on(clip, device: torch.device, dtype: torch.dtype):
+    """The clip's frames (and masks) on ``device`` in ``dtype``: the sketcher's own working copy
+    (the caller's clip is not changed)."""
+    if clip.frames.device == device and clip.frames.dtype == dtype:
+        return clip
+    return dataclasses.replace(
+        clip,
+        frames=clip.frames.to(device=device, dtype=dtype),
+        masks=None if clip.masks is None else clip.masks.to(device),
+    )
+
+
+@dataclass
+class _Step:
+    """One optimisation step: the step's frames and seeds from the sketcher's generator, then
+    :func:`~vecsketch.losses.backward_step` (chunks of frames, a backward per chunk)."""
+
+    frame_loss: Any
+    point_loss: Any
+    context: Any
+    targets: torch.Tensor
+    widths: torch.Tensor
+    colors: torch.Tensor
+    frames_per_step: int | None
+    frames_per_chunk: int | None
+    process_group: Any = None
+
+    def select(self, num_frames: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """The step's frames (sorted) and one seed per frame, both drawn from ``g`` (CPU)."""
+        k = num_frames if self.frames_per_step is None else min(self.frames_per_step, num_frames)
+        sel = torch.randperm(num_frames, generator=g)[:k].sort().values
+        seeds = torch.randint(0, 2**62, (k,), generator=g)
+        return sel, seeds
+
+    def render(self, points: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return render_strokes(points[frames], self.widths[frames],
+                              self.colors.expand(len(frames), -1, -1),
+                              height=self.targets.shape[2], width=self.targets.shape[3])  # fmt: skip
+
+    def __call__(self, points, step, g, with_frames: bool):
+        from vecsketch.losses import backward_step
+
+        frame_loss = self.frame_loss if with_frames else None
+        sel, seeds = self.select(points.shape[0], g)  # drawn every step: the stream stays aligned
+        ctx = self.context(points=points, widths=self.widths, step=step, generator=g)
+        res = backward_step(ctx, frame_loss=frame_loss, point_loss=self.point_loss,
+                            render=lambda idx: self.render(points, idx), targets=self.targets,
+                            frames=sel, seeds=seeds, frames_per_chunk=self.frames_per_chunk,
+                            process_group=self.process_group)  # fmt: skip
+        sec = res.seconds
+        timing = dict(render=sec["render"], semantic=sec["frames"], consistency=sec["points"],
+                      backward=sec["backward"] + sec["reduce"], optimizer=0.0)  # fmt: skip
+        return dict(res.terms, total=res.total), timing

@@ -13,8 +13,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import signal
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +27,7 @@ from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.model import LayeredAtlas
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
 from vecsketch.flow import FlowField, compute_flow
+from vecsketch.interrupt import InterruptFlag
 from vecsketch.video import Clip
 
 CHECKPOINT_NAME = "atlas_train.pt"
@@ -286,32 +285,6 @@ class _Trainer:
             opt.step()
 
 
-class _InterruptFlag:
-    """SIGINT sets a flag checked after each step, so a checkpoint is always a finished step."""
-
-    def __init__(self) -> None:
-        self.hit = False
-        self._old = None
-
-    def __enter__(self) -> _InterruptFlag:
-        if threading.current_thread() is threading.main_thread():
-
-            def handler(signum, frame):
-                if self.hit:  # second Ctrl-C: stop at once
-                    raise KeyboardInterrupt
-                self.hit = True
-
-            try:
-                self._old = signal.signal(signal.SIGINT, handler)
-            except ValueError:
-                self._old = None
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
 def fit_atlas(
     clip: Clip,
     config: AtlasConfig | None = None,
@@ -454,7 +427,7 @@ def fit_atlas(
     reason = "steps"
     atlas.train()
     try:
-        with _InterruptFlag() as flag:
+        with InterruptFlag() as flag:
             t_start = time.perf_counter()
             base_elapsed = elapsed
             while step < cfg.steps:

@@ -16,6 +16,7 @@ from vecsketch.init.strokes import (
     random_walk_strokes,
     stroke_probability,
 )
+from vecsketch.init.tracking import track_strokes
 from vecsketch.init.warmup import warmup
 from vecsketch.init.widths import stroke_widths, width_scale
 from vecsketch.init.xdog import otsu_threshold, xdog
@@ -31,6 +32,7 @@ __all__ = [
     "stroke_probability",
     "cross_frame_init",
     "framewise_init",
+    "track_strokes",
     "warmup",
     "width_scale",
     "stroke_widths",

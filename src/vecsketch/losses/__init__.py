@@ -6,6 +6,9 @@
 - :class:`EdgeStructureLoss` - multi-scale structure of sketch ink vs target edges.
 - :class:`ConsistencyLoss`, :class:`WarmupLoss` - atlas-space L1 between neighbouring frames /
   to the sampled source strokes.
+- :class:`MotionConsistencyLoss` - control points follow the optical flow between neighbours.
+- :class:`ObjectRegionLoss` - ink stays on the object (masks, or the atlas alpha).
+- :class:`StrokeShapeLoss` - smooth strokes of a minimum length (no scribbles, no dots).
 - :mod:`vecsketch.losses.augment` - the differentiable perspective + crop augmentation.
 
 Every loss is called as ``loss(points=..., rendered=..., targets=..., frames=..., ...)`` or
@@ -20,13 +23,21 @@ from vecsketch.losses.augment import (
     homography_from_points,
 )
 from vecsketch.losses.base import CombinedLoss, LossContext, SketchLoss
+from vecsketch.losses.chunked import StepResult, all_reduce_gradients, backward_step, frame_chunks
+from vecsketch.losses.motion import MotionConsistencyLoss
+from vecsketch.losses.region import ObjectRegionLoss, distance_to_region, region_from_alpha
 from vecsketch.losses.semantic import SemanticLoss, clip_normalize, semantic_loss
+from vecsketch.losses.shape import StrokeShapeLoss
 from vecsketch.losses.structure import EdgeStructureLoss, edge_map, ink_map
 
 __all__ = [
     "LossContext",
     "SketchLoss",
     "CombinedLoss",
+    "backward_step",
+    "frame_chunks",
+    "all_reduce_gradients",
+    "StepResult",
     "SemanticLoss",
     "semantic_loss",
     "clip_normalize",
@@ -36,6 +47,11 @@ __all__ = [
     "ConsistencyLoss",
     "WarmupLoss",
     "map_points",
+    "MotionConsistencyLoss",
+    "ObjectRegionLoss",
+    "distance_to_region",
+    "region_from_alpha",
+    "StrokeShapeLoss",
     "AugmentParams",
     "draw_augment_params",
     "apply_augment",

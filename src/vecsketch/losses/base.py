@@ -20,7 +20,20 @@ Fields (all optional):
   ``None`` means ``0 .. B-1``. Losses that cache per-frame data key the cache by it.
 - ``widths``: (T, N) float, stroke widths in pixels.
 - ``step``: int, the optimisation step (for schedules).
+- ``seeds``: (B,) int64, one random seed per rendered image, drawn by the sketcher's generator.
+  A loss that draws random numbers per image (augmentations) seeds them from its image's seed,
+  so an image's draws do not depend on which other images share the call: a step evaluated in
+  chunks of frames, or split over several processes, draws exactly what the whole step draws.
+- ``generator``: a ``torch.Generator`` for any other random draw of the step (the sketcher's
+  own, whose state it checkpoints, so a resumed run draws what the uninterrupted one would).
 - ``extras``: dict, anything else a custom loss wants.
+
+Losses whose value depends on the images (they require ``rendered``) return the *mean* over the
+B images (each image weighs the same); that is what lets a step be split into chunks of frames,
+each weighted by its share of the images, with gradients equal to the whole step's.
+
+Losses that need only ``points`` (:class:`~vecsketch.losses.ConsistencyLoss`, ...) may also be
+called with the points as their one positional argument: ``loss(points)``.
 
 To write a loss, subclass :class:`SketchLoss`, set ``requires`` and implement
 ``compute(self, ctx) -> Tensor``.
@@ -30,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -47,7 +61,7 @@ class LossContext:
     """Everything a loss may look at in one optimisation step (see the module docstring).
 
     Shapes: points (T, N, 4, 2); rendered and targets (B, 3, H, W) in [0, 1]; frames (B,) int64;
-    widths (T, N).
+    widths (T, N); seeds (B,) int64.
     """
 
     points: torch.Tensor | None = None
@@ -56,6 +70,8 @@ class LossContext:
     frames: torch.Tensor | None = None
     widths: torch.Tensor | None = None
     step: int | None = None
+    seeds: torch.Tensor | None = None
+    generator: torch.Generator | None = None
     extras: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -67,11 +83,21 @@ class LossContext:
         return dataclasses.replace(self, **changes)
 
 
-def _build_context(context: LossContext | None, fields: Mapping[str, Any]) -> LossContext:
+def _build_context(
+    context: LossContext | torch.Tensor | None,
+    fields: Mapping[str, Any],
+    positional_points: bool = False,
+) -> LossContext:
+    if isinstance(context, torch.Tensor) and positional_points:
+        if "points" in fields:
+            raise TypeError("points given twice: as the positional argument and as points=")
+        fields = dict(fields, points=context)
+        context = None
     if context is not None and not isinstance(context, LossContext):
+        also = " or the points tensor" if positional_points else ""
         raise TypeError(
-            "a loss takes keyword arguments or one LossContext as its only positional argument, "
-            f"got {describe(context)}"
+            f"a loss takes keyword arguments or one LossContext{also} as its only positional "
+            f"argument, got {describe(context)}"
         )
     names = LossContext.field_names()
     unknown = sorted(set(fields) - set(names))
@@ -95,9 +121,18 @@ class SketchLoss(nn.Module):
     """
 
     requires: ClassVar[tuple[str, ...]] = ()
+    #: The weight a sketcher gives this loss when the user sets none (the weight it was tuned
+    #: at); ``None`` for losses without a tuned weight.
+    default_weight: ClassVar[float | None] = None
 
-    def forward(self, context: LossContext | None = None, /, **fields: Any) -> torch.Tensor:
-        ctx = _build_context(context, fields)
+    def forward(
+        self, context: LossContext | torch.Tensor | None = None, /, **fields: Any
+    ) -> torch.Tensor:
+        # Point-only losses were named as ``loss(points)``: a positional tensor is the points.
+        positional_points = "points" in self.requires and not (
+            {"rendered", "targets"} & set(self.requires)
+        )
+        ctx = _build_context(context, fields, positional_points)
         for name in self.requires:
             if getattr(ctx, name) is None:
                 raise ValueError(
@@ -119,7 +154,8 @@ class CombinedLoss(SketchLoss):
             (it is not computed, so it costs nothing).
 
     After each call :attr:`breakdown` holds every term's unweighted value (floats, detached) for
-    logging. ``requires`` is the union of the terms' requirements.
+    logging and :attr:`seconds` the time each term took (forward only). ``requires`` is the union
+    of the terms' requirements.
     """
 
     def __init__(
@@ -150,15 +186,22 @@ class CombinedLoss(SketchLoss):
                 req += [r for r in loss.requires if r not in req]
         self.requires = tuple(req)  # instance attribute shadows the class default
         self.breakdown: dict[str, float] = {}
+        self.seconds: dict[str, float] = {}
+
+    def weighted_breakdown(self) -> dict[str, float]:
+        """The last call's terms times their weights (what each added to the total)."""
+        return {name: self.weights[name] * v for name, v in self.breakdown.items()}
 
     def compute(self, ctx: LossContext) -> torch.Tensor:
         total: torch.Tensor | None = None
-        self.breakdown = {}
+        self.breakdown, self.seconds = {}, {}
         for name, loss in self.terms.items():
             w = self.weights[name]
             if w == 0.0:
                 continue
+            t0 = time.perf_counter()
             value = loss(ctx)
+            self.seconds[name] = time.perf_counter() - t0
             self.breakdown[name] = float(value.detach())
             total = w * value if total is None else total + w * value
         if total is None:

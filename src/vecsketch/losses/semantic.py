@@ -160,6 +160,7 @@ class SemanticLoss(SketchLoss):
     """
 
     requires = ("rendered", "targets")
+    default_weight = 200.0  # the paper's w_semantic
 
     def __init__(
         self,
@@ -308,9 +309,30 @@ class SemanticLoss(SketchLoss):
     def _tower_state(self) -> tuple:
         return (id(self.tower), tuple(t._version for t in _tower_tensors(self.tower)))
 
-    def _draws(self, count: int) -> tuple[AugmentParams, list[int]]:
+    def _draws(
+        self, count: int, generators: list[torch.Generator] | None = None
+    ) -> tuple[AugmentParams, list[int]]:
         """``num_augs`` draws for each of ``count`` frames, frame-major, with pool ids (-1 for
-        fresh draws that must not be cached)."""
+        fresh draws that must not be cached). With ``generators`` (one per frame) each frame
+        draws from its own; else all from ``self.generator``."""
+        n = self.num_augs
+        if generators is not None:
+            per_frame = [self._draws_from(g, 1) for g in generators]
+            ids = [i for _, frame_ids in per_frame for i in frame_ids]
+            first = per_frame[0][0]
+            matrices = torch.cat([p.matrices for p, _ in per_frame])
+            return AugmentParams(matrices, first.source_size, first.out_size), ids
+        if self.augment_pool is None:
+            return self._draws_from(self.generator, count)
+        pool = len(self.augment_pool)
+        ids = [
+            int(i) for _ in range(count) for i in torch.randperm(pool, generator=self.generator)[:n]
+        ]
+        return self.augment_pool.select(ids), ids
+
+    def _draws_from(
+        self, generator: torch.Generator | None, count: int
+    ) -> tuple[AugmentParams, list[int]]:
         n = self.num_augs
         if self.augment_pool is None:
             params = draw_augment_params(
@@ -319,13 +341,11 @@ class SemanticLoss(SketchLoss):
                 distortion=self.distortion,
                 scale=self.crop_scale,
                 ratio=self.crop_ratio,
-                generator=self.generator,
+                generator=generator,
             )
             return params, [-1] * (count * n)
         pool = len(self.augment_pool)
-        ids = [
-            int(i) for _ in range(count) for i in torch.randperm(pool, generator=self.generator)[:n]
-        ]
+        ids = [int(i) for _ in range(count) for i in torch.randperm(pool, generator=generator)[:n]]
         return self.augment_pool.select(ids), ids
 
     # ------------------------------------------------------------------ the loss
@@ -357,8 +377,10 @@ class SemanticLoss(SketchLoss):
         else:
             dtype = rendered.dtype
 
+        frames_kept = list(range(b))
         if self.frames_per_step is not None and b > self.frames_per_step:
             pick = self.sample_frames(b).tolist()
+            frames_kept = pick
             rendered = rendered[pick]
             targets = targets[pick]
             frames = [frames[i] for i in pick]
@@ -378,7 +400,7 @@ class SemanticLoss(SketchLoss):
                 keys.append((f, -1))
                 target_views_of_key.append((i, None))
         if self.num_augs:
-            params, ids = self._draws(b)
+            params, ids = self._draws(b, _seeded_generators(ctx.seeds, frames_kept))
             sketch_views.append(
                 apply_augment(sk.repeat_interleave(self.num_augs, 0), params, fill=self.fill)
             )
@@ -448,6 +470,21 @@ class SemanticLoss(SketchLoss):
             )
             total = total + self.embedding_weight * (1.0 - cos).mean()
         return total.to(rendered.dtype)
+
+
+def _seeded_generators(
+    seeds: torch.Tensor | None, keep: list[int]
+) -> list[torch.Generator] | None:
+    """One CPU generator per kept image, seeded from the context's per-image seeds."""
+    if seeds is None:
+        return None
+    s = require_tensor("seeds", seeds)
+    if s.dim() != 1 or s.dtype.is_floating_point or s.dtype == torch.bool:
+        raise ValueError(f"seeds must be a (B,) integer tensor, got {describe(s)}")
+    values = s.tolist()
+    if keep and max(keep) >= len(values):
+        raise ValueError(f"seeds has {len(values)} entries, fewer than the images given")
+    return [torch.Generator().manual_seed(int(values[i])) for i in keep]
 
 
 def semantic_loss(

@@ -64,6 +64,7 @@ class EdgeStructureLoss(SketchLoss):
     """
 
     requires = ("rendered", "targets")
+    default_weight = 200.0
 
     def __init__(
         self,

@@ -4,7 +4,9 @@
   :func:`stroke_jitter` (control points vs the motion of the object under them), against a
   :class:`Motion` from ground-truth affines (:func:`motion_from_affine`), optical flow
   (:func:`motion_from_flow`) or any point map (:func:`motion_from_callable`);
-- fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object) and
+- placement: :func:`on_object` (the share of the ink on the object, per frame);
+- fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object, and
+  the edge recall: object edges within 3 px of ink) and
   :func:`clip_similarity` (CLIP embeddings, when weights are available);
 - the "Canny edges per frame" baseline :func:`canny_sketch`;
 - :func:`evaluate` (every metric that applies, as floats) and :func:`format_table`.
@@ -15,11 +17,15 @@ Definitions, what each rewards and misses: ``docs/metrics.md``.
 from vecsketch.metrics.baselines import canny_sketch
 from vecsketch.metrics.fidelity import (
     DEFAULT_CANNY,
+    DEFAULT_ON_OBJECT_DILATE,
     FidelityResult,
+    OnObjectResult,
     canny_edges,
     chamfer_fidelity,
     chamfer_from_masks,
     clip_similarity,
+    edge_recall_from_masks,
+    on_object,
 )
 from vecsketch.metrics.motion import (
     Motion,
@@ -45,7 +51,11 @@ __all__ = [
     "DEFAULT_DILATE",
     "DEFAULT_FLICKER_BLUR",
     "METRICS",
+    "DEFAULT_ON_OBJECT_DILATE",
     "FidelityResult",
+    "OnObjectResult",
+    "edge_recall_from_masks",
+    "on_object",
     "FlickerResult",
     "JitterResult",
     "Motion",

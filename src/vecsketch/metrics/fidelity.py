@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vecsketch._checks import describe, same_device
+from vecsketch._checks import describe, require_tensor, same_device
 from vecsketch.metrics.region import (
     DEFAULT_DILATE,
     check_frames,
@@ -122,6 +122,9 @@ class FidelityResult:
     - ``per_frame``: (T,) float64 symmetric chamfer distance.
     - ``sketch_to_edge``, ``edge_to_sketch``: (T,) float64 the two one-sided terms.
     - ``mean_sketch_to_edge``, ``mean_edge_to_sketch``: their means.
+    - ``edge_recall``: (T,) float64 fraction of the object's edge pixels within
+      ``recall_radius`` pixels of ink (1 where a frame has no edge pixel); higher is better.
+    - ``mean_edge_recall``: its mean.
     """
 
     mean: float
@@ -130,6 +133,8 @@ class FidelityResult:
     edge_to_sketch: torch.Tensor
     mean_sketch_to_edge: float
     mean_edge_to_sketch: float
+    edge_recall: torch.Tensor | None = None
+    mean_edge_recall: float = float("nan")
 
 
 def _distance_to(mask: np.ndarray, cap: float) -> np.ndarray:
@@ -139,6 +144,30 @@ def _distance_to(mask: np.ndarray, cap: float) -> np.ndarray:
     if not mask.any():
         return np.full(mask.shape, cap)
     return np.minimum(distance_transform_edt(~mask), cap)
+
+
+def edge_recall_from_masks(
+    sketch: torch.Tensor, edges: torch.Tensor, *, radius: float = 3.0
+) -> torch.Tensor:
+    """Fraction of ``edges`` pixels within ``radius`` pixels (centre to centre) of a ``sketch``
+    pixel, per frame, for bool (T, 1, H, W) sets: (T,) CPU float64; 1 where a frame has no edge
+    pixel (nothing to recall), 0 where it has edges but no ink."""
+    if sketch.shape != edges.shape or sketch.dim() != 4:
+        raise ValueError(
+            f"sketch and edges must be bool (T, 1, H, W) of one shape, got {describe(sketch)} "
+            f"and {describe(edges)}"
+        )
+    if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius >= 0:
+        raise ValueError(f"radius must be a number of pixels >= 0, got {radius!r}")
+    out = []
+    for s, e in zip(sketch[:, 0].cpu().numpy(), edges[:, 0].cpu().numpy(), strict=True):
+        if not e.any():
+            out.append(1.0)
+        elif not s.any():
+            out.append(0.0)
+        else:
+            out.append(float((_distance_to(s, math.inf)[e] <= radius + 1e-9).mean()))
+    return torch.tensor(out, dtype=torch.float64)
 
 
 def chamfer_from_masks(
@@ -186,6 +215,7 @@ def chamfer_fidelity(
     blur: float = 0.0,
     max_distance: float | None = None,
     masks: torch.Tensor | None = None,
+    recall_radius: float = 3.0,
 ) -> FidelityResult:
     """Symmetric chamfer distance (pixels) between the sketch's ink and the object's edges.
 
@@ -200,6 +230,7 @@ def chamfer_fidelity(
         max_distance: truncate distances here (robust to a few far outliers); default the
             image diagonal (no truncation).
         masks: (T, 1, H, W) bool, overriding the clip's.
+        recall_radius: an edge pixel is recalled when ink lies within this many pixels.
 
     Returns:
         a :class:`FidelityResult` of CPU float64 tensors. 0 when the sketch's ink is exactly the
@@ -220,6 +251,7 @@ def chamfer_fidelity(
                         dilate=dilate, blur=blur)  # fmt: skip
     drawn = ink(frames.detach()) > ink_threshold
     s2e, e2s = chamfer_from_masks(drawn, edges, max_distance=max_distance)
+    recall = edge_recall_from_masks(drawn, edges, radius=recall_radius)
     per = 0.5 * (s2e + e2s)
     return FidelityResult(
         mean=float(per.mean()),
@@ -228,7 +260,70 @@ def chamfer_fidelity(
         edge_to_sketch=e2s,
         mean_sketch_to_edge=float(s2e.mean()),
         mean_edge_to_sketch=float(e2s.mean()),
+        edge_recall=recall,
+        mean_edge_recall=float(recall.mean()),
     )
+
+
+_INK_FLOOR = 1e-4
+
+#: The on-object region's growth in pixels (#10: 97 % of the ink within the mask grown by 8 px).
+DEFAULT_ON_OBJECT_DILATE = 8
+
+
+@dataclass
+class OnObjectResult:
+    """Share of the sketch's ink on the object (higher is better).
+
+    - ``per_frame``: (T,) float64 ink inside the grown mask / all ink (1 for a frame with no ink).
+    - ``mean``, ``worst``: its mean and minimum over frames; ``worst_frame`` the index of the
+      minimum.
+    """
+
+    per_frame: torch.Tensor
+    mean: float
+    worst: float
+    worst_frame: int
+
+
+def on_object(
+    sketch_frames: torch.Tensor,
+    masks: torch.Tensor | Clip,
+    *,
+    dilate: int = DEFAULT_ON_OBJECT_DILATE,
+) -> OnObjectResult:
+    """How much of the sketch's ink lies on the object: ink mass inside the masks grown by
+    ``dilate`` pixels over the whole ink mass, per frame.
+
+    Args:
+        sketch_frames: (T, 3, H, W) or (T, 1, H, W) float in [0, 1].
+        masks: (T, 1, H, W) bool foreground masks, or a :class:`~vecsketch.video.Clip` with masks.
+        dilate: pixels the masks grow by (outline strokes sit on the silhouette and spill past).
+    Returns:
+        an :class:`OnObjectResult`. A stroke left behind on empty paper when the object moves
+        away lowers its frame's share by its ink.
+    """
+    frames = check_frames("sketch_frames", sketch_frames)
+    if isinstance(masks, Clip):
+        if masks.masks is None:
+            raise ValueError("on_object needs masks: the clip has none")
+        masks = masks.masks
+    require_tensor("masks", masks)
+    want = (frames.shape[0], 1, frames.shape[2], frames.shape[3])
+    if masks.dtype != torch.bool or tuple(masks.shape) != want:
+        raise ValueError(f"masks must be a {want} bool tensor, got {describe(masks)}")
+    same_device("masks", masks, "sketch_frames", frames)
+    dilate = require_dilate("dilate", dilate)
+    region = dilate_masks(masks, dilate).to(torch.float64)
+    mass = ink(frames.detach()).to(torch.float64)
+    # White paper's luma rounds to 1 +- 1e-7 (float32): that is not ink. 1e-4 is far below
+    # the faintest visible ink (1/255).
+    mass = torch.where(mass > _INK_FLOOR, mass, torch.zeros_like(mass))
+    total = mass.flatten(1).sum(1)
+    inside = (mass * region).flatten(1).sum(1)
+    share = torch.where(total > 0, inside / total.clamp(min=1e-300), torch.ones_like(total)).cpu()
+    worst = int(share.argmin())
+    return OnObjectResult(share, float(share.mean()), float(share[worst]), worst)
 
 
 def _to_tower_input(images: torch.Tensor, resolution: int) -> torch.Tensor:

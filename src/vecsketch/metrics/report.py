@@ -17,7 +17,13 @@ import torch
 
 from vecsketch._checks import describe
 from vecsketch.flow import compute_flow
-from vecsketch.metrics.fidelity import DEFAULT_CANNY, chamfer_fidelity, clip_similarity
+from vecsketch.metrics.fidelity import (
+    DEFAULT_CANNY,
+    DEFAULT_ON_OBJECT_DILATE,
+    chamfer_fidelity,
+    clip_similarity,
+    on_object,
+)
 from vecsketch.metrics.motion import Motion, as_motion, motion_from_affine, motion_from_flow
 from vecsketch.metrics.region import DEFAULT_DILATE
 from vecsketch.metrics.temporal import DEFAULT_FLICKER_BLUR, flicker, stroke_jitter
@@ -33,6 +39,9 @@ METRICS: dict[str, tuple[str, str, str]] = {
     "chamfer": ("chamfer px", "lower", "symmetric chamfer distance to Canny edges, pixels"),
     "chamfer_s2e": ("sketch->edge px", "lower", "ink pixels' distance to edges (precision)"),
     "chamfer_e2s": ("edge->sketch px", "lower", "edge pixels' distance to ink (recall)"),
+    "edge_recall": ("edge recall", "higher", "object edge pixels within 3 px of ink"),
+    "on_object": ("on-object", "higher", "ink on the object (mask + 8 px), mean over frames"),
+    "on_object_worst": ("on-object worst", "higher", "ink on the object in the worst frame"),
     "clip": ("CLIP cos", "higher", "cosine of CLIP embeddings, sketch vs frame"),
 }
 
@@ -62,6 +71,7 @@ def evaluate(
     canny: tuple[float, float] = DEFAULT_CANNY,
     ink_threshold: float = 0.5,
     flicker_blur: float = DEFAULT_FLICKER_BLUR,
+    on_object_dilate: int = DEFAULT_ON_OBJECT_DILATE,
 ) -> dict[str, float]:
     """Every metric that applies, as plain floats keyed as in :data:`METRICS`.
 
@@ -77,10 +87,12 @@ def evaluate(
         tower: a CLIP visual tower for the ``clip`` key; None: no ``clip`` key.
         dilate, canny, ink_threshold: as in :func:`flicker` / :func:`chamfer_fidelity`.
         flicker_blur: :func:`flicker`'s ``blur``.
+        on_object_dilate: :func:`~vecsketch.metrics.on_object`'s ``dilate`` (with masks).
 
     Returns:
         ``{"flicker", "flicker_rel", ["jitter", "jitter_median"], "chamfer", "chamfer_s2e",
-        "chamfer_e2s", ["clip"]}`` -> float.
+        "chamfer_e2s", "edge_recall", ["on_object", "on_object_worst"], ["clip"]}`` -> float
+        (jitter with points, on-object with masks, clip with a tower).
     """
     if not isinstance(clip, Clip):
         raise TypeError(f"clip must be a vecsketch.video.Clip, got {describe(clip)}")
@@ -117,6 +129,11 @@ def evaluate(
     out["chamfer"] = fd.mean
     out["chamfer_s2e"] = fd.mean_sketch_to_edge
     out["chamfer_e2s"] = fd.mean_edge_to_sketch
+    out["edge_recall"] = fd.mean_edge_recall
+    if clip.masks is not None:
+        oo = on_object(sketch_frames, clip.masks, dilate=on_object_dilate)
+        out["on_object"] = oo.mean
+        out["on_object_worst"] = oo.worst
     if tower is not None:
         out["clip"] = float(clip_similarity(sketch_frames, clip.frames, tower).double().mean())
     return out

@@ -1,0 +1,127 @@
+"""Keep the ink on the object: a penalty on stroke samples outside the object's region.
+
+The paper sketches the object alone (its frames are whitened outside the mask), yet nothing in
+L_semantic + L_consistency stops a stroke from being dragged off the object when the
+correspondence is wrong for a few frames: on real motion (a leg swinging, a head turning, the
+object shrinking as it walks away) such strokes are left behind as marks on empty paper.
+:class:`ObjectRegionLoss` says where the object is::
+
+    L = sum_t sum_n sum_s  relu(D_t(c_n^t(s_j)) - margin)
+
+with ``c_n^t(s_j)`` J samples along stroke n in frame t (ends included) and ``D_t`` the Euclidean
+distance (pixels) from a pixel to the object's region in frame t (0 inside), read bilinearly.
+Ink may reach ``margin`` pixels past the silhouette (an outline stroke sits on it) for free; past
+that the pull grows linearly, so a stray stroke is drawn back to the nearest part of the object
+with a constant force, whatever how far it strayed.
+
+The region is a (T, 1, H, W) mask: the clip's masks, or the atlas's foreground alpha > 0.5 when
+there are none (:func:`region_from_alpha`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from vecsketch._checks import describe, require_positive_int, require_tensor
+from vecsketch.bezier import evaluate
+from vecsketch.flow import sample_bilinear
+from vecsketch.losses.atlas import _check_points, _check_reduction
+from vecsketch.losses.base import LossContext, SketchLoss
+
+__all__ = ["ObjectRegionLoss", "distance_to_region", "region_from_alpha"]
+
+
+def distance_to_region(masks: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance in pixels from every pixel centre to the nearest region pixel.
+
+    Args:
+        masks: (T, 1, H, W) or (T, H, W) bool (or 0/1) region masks.
+    Returns:
+        (T, 1, H, W) float32 on the masks' device: 0 on the region, elsewhere the distance from
+        the pixel centre to the region's nearest pixel edge (centre-to-centre distance minus half
+        a pixel); frames with an empty region get 0 everywhere (nothing to pull towards).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    require_tensor("masks", masks)
+    if masks.dim() == 3:
+        masks = masks[:, None]
+    if masks.dim() != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must have shape (T, 1, H, W) or (T, H, W), got {describe(masks)}")
+    m = masks.detach().cpu().numpy() > 0.5
+    out = np.zeros(m.shape, dtype=np.float32)
+    for t in range(m.shape[0]):
+        if m[t, 0].any():
+            # The transform measures centre to centre; the region ends half a pixel before the
+            # nearest region pixel's centre (exact along the axes).
+            out[t, 0] = np.maximum(distance_transform_edt(~m[t, 0]) - 0.5, 0.0)
+    return torch.from_numpy(out).to(masks.device)
+
+
+def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """(T, 1, H, W) foreground alpha (e.g. stacked ``LayeredAtlas.alpha(t)``) -> bool region."""
+    require_tensor("alpha", alpha)
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
+    return alpha > threshold
+
+
+class ObjectRegionLoss(SketchLoss):
+    """Penalty on stroke samples farther than ``margin`` pixels from the object's region.
+
+    Call with ``points`` (T, N, 4, 2) float, pixels (T must match the masks). Zero exactly when
+    every sample of every stroke lies within ``margin`` of the region in its frame.
+
+    Args:
+        masks: (T, 1, H, W) or (T, H, W) bool region of the object per frame.
+        margin: free distance past the region, pixels (>= 0).
+        samples: samples per stroke, ends included (>= 2).
+        reduction: ``"sum"`` or ``"mean"`` (over T x N x samples).
+    """
+
+    requires = ("points",)
+
+    def __init__(
+        self,
+        masks: torch.Tensor,
+        *,
+        margin: float = 2.0,
+        samples: int = 8,
+        reduction: str = "sum",
+    ) -> None:
+        super().__init__()
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
+            math.isfinite(margin) and margin >= 0
+        ):
+            raise ValueError(f"margin must be a number >= 0, got {margin!r}")
+        self.margin = float(margin)
+        self.samples = require_positive_int("samples", samples, minimum=2)
+        self.reduction = _check_reduction(reduction)
+        self.register_buffer("distance", distance_to_region(masks), persistent=False)
+        self.register_buffer(
+            "s", torch.linspace(0.0, 1.0, self.samples, dtype=torch.float64), persistent=False
+        )
+
+    def compute(self, ctx: LossContext) -> torch.Tensor:
+        points = _check_points(ctx.points)
+        t_count, _, h, w = self.distance.shape
+        if points.shape[0] != t_count:
+            raise ValueError(f"points has {points.shape[0]} frames but the masks have {t_count}")
+        if points.device != self.distance.device:
+            raise ValueError(
+                f"points are on {points.device} but the masks on {self.distance.device}"
+            )
+        curve = evaluate(points, self.s.to(points.dtype))  # (T, N, J, 2)
+        xy = curve.reshape(t_count, -1, 2)
+        d = sample_bilinear(self.distance.to(points.dtype), xy)[..., 0]  # (T, N*J)
+        # Outside the frame the border value is read; add how far past the frame edge it is.
+        lo = xy.new_zeros(())
+        past = (
+            torch.maximum(-xy[..., 0], lo) + torch.maximum(xy[..., 0] - w, lo)
+            + torch.maximum(-xy[..., 1], lo) + torch.maximum(xy[..., 1] - h, lo)
+        )  # fmt: skip
+        excess = torch.relu(d + past - self.margin)
+        return excess.sum() if self.reduction == "sum" else excess.mean()
