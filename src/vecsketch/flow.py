@@ -24,6 +24,7 @@ import torch
 
 from vecsketch._checks import describe, require_float, require_tensor
 from vecsketch.atomic import atomic_target
+from vecsketch.imaging import luma, pixel_centres
 from vecsketch.video import Clip
 
 METHODS = ("dis", "farneback")
@@ -65,9 +66,8 @@ def default_cache_dir() -> Path:
 
 
 def _to_gray_u8(frames: torch.Tensor) -> np.ndarray:
-    """(T, 3, H, W) float in [0, 1] -> (T, H, W) uint8 luma (Rec. 601)."""
-    x = frames.detach().to("cpu", torch.float64).clamp(0, 1)
-    y = 0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]
+    """(T, 3, H, W) float in [0, 1] -> (T, H, W) uint8 luma (:func:`vecsketch.imaging.luma`)."""
+    y = luma(frames.detach().to("cpu", torch.float64).clamp(0, 1))[:, 0]
     return (y * 255.0 + 0.5).floor().to(torch.uint8).numpy()
 
 
@@ -129,12 +129,8 @@ def consistency_mask(
             f"{describe(f_ab)} and {describe(f_ba)}"
         )
     b, _, h, w = f_ab.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=f_ab.dtype, device=f_ab.device) + 0.5,
-        torch.arange(w, dtype=f_ab.dtype, device=f_ab.device) + 0.5,
-        indexing="ij",
-    )
-    target = torch.stack((xs, ys), dim=0)[None] + f_ab  # (B, 2, H, W)
+    centres = pixel_centres(h, w, dtype=f_ab.dtype, device=f_ab.device).permute(2, 0, 1)
+    target = centres[None] + f_ab  # (B, 2, H, W)
     pts = target.flatten(2).transpose(1, 2)  # (B, HW, 2)
     back = sample_bilinear(f_ba, pts).transpose(1, 2).reshape(b, 2, h, w)
     err = (f_ab + back).norm(dim=1, keepdim=True)

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from vecsketch.atlas.model import LayeredAtlas
+from vecsketch.imaging import pixel_centres
 from vecsketch.video import Clip, write_image, write_video
 
 
@@ -45,12 +46,7 @@ def atlas_coverage(
     """Where foreground pixels (alpha > threshold) land in the foreground atlas: (1, R, R) bool."""
     p = next(atlas.parameters())
     cover = torch.zeros(resolution * resolution, dtype=torch.bool, device=p.device)
-    ys, xs = torch.meshgrid(
-        torch.arange(atlas.height, dtype=p.dtype, device=p.device) + 0.5,
-        torch.arange(atlas.width, dtype=p.dtype, device=p.device) + 0.5,
-        indexing="ij",
-    )
-    xy = torch.stack((xs, ys), -1).reshape(-1, 2)
+    xy = pixel_centres(atlas.height, atlas.width, dtype=p.dtype, device=p.device).reshape(-1, 2)
     for t in range(atlas.num_frames):
         fg = atlas.alpha(t).reshape(-1) > threshold
         if not fg.any():

@@ -25,6 +25,7 @@ from __future__ import annotations
 import torch
 
 from vecsketch.atlas.coords import Normalizer
+from vecsketch.imaging import luma, pixel_centres
 
 MIN_POINTS = 50
 
@@ -75,9 +76,8 @@ def chain_to_reference(pair_maps: list[torch.Tensor], reference: int) -> list[to
 
 
 def _gray(frame: torch.Tensor):
-    """(3, H, W) float in [0, 1] -> (H, W) float32 numpy luma."""
-    f = frame.detach().to("cpu", torch.float32)
-    return (0.299 * f[0] + 0.587 * f[1] + 0.114 * f[2]).numpy()
+    """(3, H, W) float in [0, 1] -> (H, W) float32 numpy luma (:func:`vecsketch.imaging.luma`)."""
+    return luma(frame.detach().to("cpu", torch.float32)[None])[0, 0].numpy()
 
 
 # OpenCV puts pixel (i, j)'s centre at (j, i); vecsketch at (j + 0.5, i + 0.5).
@@ -148,12 +148,8 @@ def _refine_chain(frames, masks, maps, g, ref: int, layer: str) -> list[torch.Te
             region = torch.ones(h, w, dtype=torch.bool)
         if layer == "background" and masks is not None:
             # drop template pixels that land on the foreground of the reference frame
-            ys, xs = torch.meshgrid(
-                torch.arange(h, dtype=torch.float64) + 0.5,
-                torch.arange(w, dtype=torch.float64) + 0.5,
-                indexing="ij",
-            )
-            p = torch.stack((xs, ys, torch.ones_like(xs)), -1) @ init.t()
+            xy = pixel_centres(h, w, dtype=torch.float64)
+            p = torch.cat((xy, torch.ones(h, w, 1, dtype=torch.float64)), -1) @ init.t()
             j = p[..., 0].floor().long().clamp(0, w - 1)
             i = p[..., 1].floor().long().clamp(0, h - 1)
             region = region & ~_dilate(masks[ref, 0].cpu(), 3)[i, j]
@@ -194,12 +190,7 @@ def affine_from_flow(
         return None
     ref = t_count // 2 if reference is None else int(reference)
     h, w = norm.height, norm.width
-    ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64) + 0.5,
-        torch.arange(w, dtype=torch.float64) + 0.5,
-        indexing="ij",
-    )
-    grid = torch.stack((xs, ys), -1)
+    grid = pixel_centres(h, w, dtype=torch.float64)
     maps = []
     for t in range(t_count - 1):
         ok = flow.forward_mask[t, 0].cpu()

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from vecsketch._checks import describe, require_positive_int
+from vecsketch.imaging import pixel_centres
 
 if TYPE_CHECKING:  # metrics is imported by the model; avoid the cycle at run time
     from vecsketch.atlas.model import LayeredAtlas
@@ -82,15 +83,6 @@ class CorrespondenceResult:
 
     def to_dict(self) -> dict[str, Any]:
         return {"mean": self.mean, "median": self.median, "pairs": [asdict(p) for p in self.pairs]}
-
-
-def _pixel_centres(h: int, w: int, dtype, device) -> torch.Tensor:
-    ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=dtype, device=device) + 0.5,
-        torch.arange(w, dtype=dtype, device=device) + 0.5,
-        indexing="ij",
-    )
-    return torch.stack((xs, ys), -1)  # (H, W, 2)
 
 
 def _dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
@@ -202,7 +194,7 @@ def correspondence_error(
     p0 = next(atlas.parameters())
     dtype, device = p0.dtype, p0.device
     h, w = clip.height, clip.width
-    centres = _pixel_centres(h, w, dtype, device)
+    centres = pixel_centres(h, w, dtype=dtype, device=device)  # (H, W, 2)
     gen = torch.Generator().manual_seed(seed)
     results: list[PairError] = []
     pooled: list[torch.Tensor] = []

@@ -26,6 +26,7 @@ from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.coords import Normalizer
 from vecsketch.atlas.mapping import AtlasMapping
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.imaging import pixel_centres
 from vecsketch.video import Clip
 
 # Frame indices: a python number (broadcast) or a tensor broadcastable to the points.
@@ -231,12 +232,7 @@ class LayeredAtlas(nn.Module):
         if not 0 <= t < self.num_frames:
             raise ValueError(f"t must be in [0, {self.num_frames - 1}], got {t}")
         p = self._param()
-        ys, xs = torch.meshgrid(
-            torch.arange(self.height, dtype=p.dtype, device=p.device) + 0.5,
-            torch.arange(self.width, dtype=p.dtype, device=p.device) + 0.5,
-            indexing="ij",
-        )
-        xy = torch.stack((xs, ys), -1).reshape(-1, 2)
+        xy = pixel_centres(self.height, self.width, dtype=p.dtype, device=p.device).reshape(-1, 2)
         return self.norm.xyt(
             xy, torch.full((xy.shape[0],), float(t), dtype=p.dtype, device=p.device)
         )

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vecsketch._checks import describe, require_float, require_range, require_tensor, same_device
-from vecsketch.losses.filters import gaussian_blur, gradient_magnitude, luminance
+from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
 from vecsketch.losses.semantic import clip_normalize
 
 __all__ = ["clip_saliency", "fallback_saliency"]
@@ -136,7 +136,7 @@ def fallback_saliency(
     s = float(sigma) if sigma is not None else min(h, w) / 14.0
     if not (math.isfinite(s) and s > 0):
         raise ValueError(f"sigma must be a positive number, got {sigma!r}")
-    density = gaussian_blur(gradient_magnitude(gaussian_blur(luminance(images), 1.0)), s)
+    density = gaussian_blur(gradient_magnitude(gaussian_blur(luma(images), 1.0)), s)
     sal = _minmax(density)
     if m is not None:
         soft = (2.0 * gaussian_blur(m, max(min(h, w) / 100.0, 0.5))).clamp(max=1.0)

@@ -26,7 +26,7 @@ import math
 import torch
 
 from vecsketch._checks import require_finite, require_float, require_tensor
-from vecsketch.losses.filters import gaussian_blur, luminance
+from vecsketch.imaging import gaussian_blur, luma
 
 __all__ = ["xdog", "otsu_threshold"]
 
@@ -100,7 +100,7 @@ def xdog(
             raise ValueError(f"{name} must be a positive number, got {v!r}")
     if variant not in ("winnemoller", "clipasso"):
         raise ValueError(f"variant must be 'winnemoller' or 'clipasso', got {variant!r}")
-    grey = luminance(batch)
+    grey = luma(batch)
     d = gaussian_blur(grey, sigma) - gamma * gaussian_blur(grey, sigma * k)
     if variant == "winnemoller":
         t = torch.where(d >= epsilon, torch.ones_like(d), 1.0 + torch.tanh(phi * (d - epsilon)))

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
+from vecsketch.imaging import pixel_centres
 
 __all__ = ["AugmentParams", "draw_augment_params", "apply_augment", "homography_from_points"]
 
@@ -214,10 +215,8 @@ def apply_augment(
         )
     h_src, w_src = params.source_size
     h_out, w_out = params.out_size
-    ys = torch.arange(h_out, dtype=torch.float64) + 0.5
-    xs = torch.arange(w_out, dtype=torch.float64) + 0.5
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    pix = torch.stack([gx, gy, torch.ones_like(gx)], dim=0).reshape(3, -1)
+    xy = pixel_centres(h_out, w_out, dtype=torch.float64).reshape(-1, 2)
+    pix = torch.cat([xy.t(), torch.ones(1, len(xy), dtype=torch.float64)], dim=0)  # (3, P)
     q = params.matrices @ pix  # (V, 3, P), float64 on the CPU: a few hundred KB
     x = q[:, 0] / q[:, 2]
     y = q[:, 1] / q[:, 2]

@@ -24,15 +24,11 @@ import torch
 import torch.nn.functional as F
 
 from vecsketch._checks import require_float, require_positive_int, require_shape, require_tensor
+from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
+from vecsketch.imaging import ink as ink_map  # the metrics' ink too: one definition of ink
 from vecsketch.losses.base import LossContext, SketchLoss
-from vecsketch.losses.filters import gaussian_blur, gradient_magnitude, luminance
 
 __all__ = ["EdgeStructureLoss", "edge_map", "ink_map"]
-
-
-def ink_map(rendered: torch.Tensor) -> torch.Tensor:
-    """Ink of a sketch on white paper: ``1 - luma``. (B, 3, H, W) -> (B, 1, H, W)."""
-    return 1.0 - luminance(rendered)
 
 
 def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99) -> torch.Tensor:
@@ -44,7 +40,7 @@ def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99
     Returns:
         (B, 1, H, W).
     """
-    g = gradient_magnitude(gaussian_blur(luminance(images), sigma))
+    g = gradient_magnitude(gaussian_blur(luma(images), sigma))
     q = torch.quantile(g.flatten(1), quantile, dim=1).clamp(min=1e-3)  # flat images: no edges
     return (g / q.view(-1, 1, 1, 1)).clamp(max=1.0)
 

@@ -80,7 +80,7 @@ def canny_edges(
     Args:
         frames: a :class:`~vecsketch.video.Clip` (its masks are used unless ``masks`` is given)
             or (T, 3, H, W) float in [0, 1].
-        canny: (low, high) hysteresis thresholds on the 8-bit Rec. 601 luma.
+        canny: (low, high) hysteresis thresholds on the 8-bit luma (:func:`vecsketch.imaging.luma`).
         masks: (T, 1, H, W) bool; None (and no clip masks): edges everywhere.
         dilate: grow the masks by this many pixels, so the silhouette's own edge is kept.
         blur: Gaussian sigma in pixels applied before Canny (0: none).

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from vecsketch._checks import describe, require_float, require_tensor, same_device
 from vecsketch.flow import FlowField, sample_bilinear
+from vecsketch.imaging import pixel_centres  # re-exported: it was defined here
 from vecsketch.metrics.region import nearest_pixel
 from vecsketch.video import Clip
 
@@ -35,16 +36,6 @@ from vecsketch.video import Clip
 PointMap = Callable[[int, int, torch.Tensor], torch.Tensor]
 
 LAYERS = ("foreground", "background", "composite")
-
-
-def pixel_centres(height: int, width: int, *, dtype: torch.dtype, device) -> torch.Tensor:
-    """(H, W, 2) pixel centres (x, y) = (j + 0.5, i + 0.5)."""
-    ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=dtype, device=device) + 0.5,
-        torch.arange(width, dtype=dtype, device=device) + 0.5,
-        indexing="ij",
-    )
-    return torch.stack((xs, ys), dim=-1)
 
 
 def warp(image: torch.Tensor, flow: torch.Tensor, *, padding: str = "zeros") -> torch.Tensor:

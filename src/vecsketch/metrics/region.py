@@ -3,25 +3,34 @@
 Every metric of :mod:`vecsketch.metrics` judges the sketch of the *foreground object*: strokes are
 drawn on the object, and their ink spills a few pixels past its silhouette (stroke width plus the
 rasterizer's 2.15 px prefilter), so the regions are the foreground masks grown by a disc of
-``dilate`` pixels. Ink is ``1 - luma`` of the sketch frame, so white paper is 0 and black ink 1
-whatever the stroke colours.
+``dilate`` pixels. Ink is ``1 - luma`` of the sketch frame (:func:`vecsketch.imaging.ink`, the
+losses' ink too), so white paper is 0 and black ink 1 whatever the stroke colours.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn.functional as F
 
 from vecsketch._checks import describe, require_float, require_tensor
 
+# Re-exported: the metrics' ink and blur are the ones of vecsketch.imaging.
+from vecsketch.imaging import gaussian_blur, ink
+
+__all__ = [
+    "DEFAULT_DILATE",
+    "check_frames",
+    "dilate_masks",
+    "disc",
+    "gaussian_blur",
+    "ink",
+    "nearest_pixel",
+    "require_dilate",
+]
+
 #: Default mask dilation in pixels: a 2-3 px stroke centred on the outline reaches about
 #: 1.5 px + 1.1 px (prefilter) past it; 4 px also covers small mask errors of real clips.
 DEFAULT_DILATE = 4
-
-# Rec. 601 luma, as vecsketch.flow uses for its grey frames.
-_LUMA = (0.299, 0.587, 0.114)
 
 
 def require_dilate(name: str, value: object) -> int:
@@ -48,23 +57,6 @@ def check_frames(name: str, frames: object, *, min_frames: int = 1) -> torch.Ten
                 f"{name} must be images with values in [0, 1], got values in [{lo:.6g}, {hi:.6g}]"
             )
     return x
-
-
-def ink(frames: torch.Tensor) -> torch.Tensor:
-    """Ink of images: ``1 - luma``, clamped to [0, 1].
-
-    Args:
-        frames: (T, 3, H, W) RGB or (T, 1, H, W) grey, float in [0, 1].
-
-    Returns:
-        (T, 1, H, W), same dtype and device: 0 on white paper, 1 on black ink.
-    """
-    if frames.shape[1] == 1:
-        grey = frames
-    else:
-        w = torch.tensor(_LUMA, dtype=frames.dtype, device=frames.device).view(1, 3, 1, 1)
-        grey = (frames * w).sum(dim=1, keepdim=True)
-    return (1.0 - grey).clamp(0.0, 1.0)
 
 
 def disc(radius: int, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
@@ -110,22 +102,3 @@ def nearest_pixel(xy: torch.Tensor, height: int, width: int) -> tuple[torch.Tens
     col = col.nan_to_num(0).clamp(0, width - 1).long()
     row = row.nan_to_num(0).clamp(0, height - 1).long()
     return row * width + col, inside
-
-
-def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur of (B, C, H, W) images, ``sigma`` in pixels (0: unchanged).
-
-    The kernel is truncated at 3 sigma and renormalised; borders are replicated, so a constant
-    image stays constant. Same dtype and device.
-    """
-    if sigma <= 0:
-        return images
-    radius = max(1, int(math.ceil(3.0 * sigma)))
-    x = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
-    k = torch.exp(-0.5 * (x / sigma) ** 2)
-    k = k / k.sum()
-    b, c, h, w = images.shape
-    y = images.reshape(b * c, 1, h, w)
-    y = F.conv2d(F.pad(y, (radius, radius, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
-    y = F.conv2d(F.pad(y, (0, 0, radius, radius), mode="replicate"), k.view(1, 1, -1, 1))
-    return y.reshape(b, c, h, w)
