@@ -18,12 +18,15 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
-from vecsketch.atlas.model import LayeredAtlas
 from vecsketch.imaging import pixel_centres
 from vecsketch.video import Clip, write_image, write_video
+
+if TYPE_CHECKING:  # the model imports this module (LayeredAtlas.export); only its type is used
+    from vecsketch.atlas.model import LayeredAtlas
 
 
 @torch.no_grad()

@@ -20,7 +20,7 @@ import torch
 from vecsketch._checks import describe, require_positive_int
 from vecsketch.imaging import pixel_centres
 
-if TYPE_CHECKING:  # metrics is imported by the model; avoid the cycle at run time
+if TYPE_CHECKING:  # the model imports this module (LayeredAtlas.psnr); only its type is used
     from vecsketch.atlas.model import LayeredAtlas
     from vecsketch.video import Clip
 

@@ -24,7 +24,10 @@ from vecsketch.atlas.alpha import AlphaNetwork
 from vecsketch.atlas.colour import BACKGROUND, FOREGROUND, AtlasColor
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.coords import Normalizer
+from vecsketch.atlas.export import export_atlas
 from vecsketch.atlas.mapping import AtlasMapping
+from vecsketch.atlas.metrics import mask_iou as _mask_iou
+from vecsketch.atlas.metrics import psnr as _psnr
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
 from vecsketch.imaging import pixel_centres
 from vecsketch.video import Clip
@@ -265,8 +268,6 @@ class LayeredAtlas(nn.Module):
 
     def psnr(self, clip: Clip) -> torch.Tensor:
         """Reconstruction PSNR (dB) per frame against ``clip`` (the training clip): (T,)."""
-        from vecsketch.atlas.metrics import psnr as _psnr
-
         self._check_clip(clip)
         out = []
         for t in range(self.num_frames):
@@ -276,13 +277,11 @@ class LayeredAtlas(nn.Module):
 
     def mask_iou(self, clip: Clip, threshold: float = 0.5) -> torch.Tensor:
         """IoU of (alpha > threshold) with ``clip.masks`` per frame: (T,)."""
-        from vecsketch.atlas.metrics import mask_iou
-
         self._check_clip(clip)
         if clip.masks is None:
             raise ValueError("mask_iou needs a clip with masks")
         return torch.stack(
-            [mask_iou(self.alpha(t) > threshold, clip.masks[t]) for t in range(self.num_frames)]
+            [_mask_iou(self.alpha(t) > threshold, clip.masks[t]) for t in range(self.num_frames)]
         )
 
     def _check_clip(self, clip: Clip) -> None:
@@ -338,8 +337,6 @@ class LayeredAtlas(nn.Module):
         self, out_dir: str | os.PathLike, clip: Clip | None = None, **kwargs: Any
     ) -> dict[str, Path]:
         """Write the pictures people look at; see :func:`vecsketch.atlas.export.export_atlas`."""
-        from vecsketch.atlas.export import export_atlas
-
         return export_atlas(self, out_dir, clip, **kwargs)
 
 
