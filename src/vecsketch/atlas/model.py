@@ -24,8 +24,12 @@ from vecsketch.atlas.alpha import AlphaNetwork
 from vecsketch.atlas.colour import BACKGROUND, FOREGROUND, AtlasColor
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.coords import Normalizer
+from vecsketch.atlas.export import export_atlas
 from vecsketch.atlas.mapping import AtlasMapping
+from vecsketch.atlas.metrics import mask_iou as _mask_iou
+from vecsketch.atlas.metrics import psnr as _psnr
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.imaging import pixel_centres
 from vecsketch.video import Clip
 
 # Frame indices: a python number (broadcast) or a tensor broadcastable to the points.
@@ -231,12 +235,7 @@ class LayeredAtlas(nn.Module):
         if not 0 <= t < self.num_frames:
             raise ValueError(f"t must be in [0, {self.num_frames - 1}], got {t}")
         p = self._param()
-        ys, xs = torch.meshgrid(
-            torch.arange(self.height, dtype=p.dtype, device=p.device) + 0.5,
-            torch.arange(self.width, dtype=p.dtype, device=p.device) + 0.5,
-            indexing="ij",
-        )
-        xy = torch.stack((xs, ys), -1).reshape(-1, 2)
+        xy = pixel_centres(self.height, self.width, dtype=p.dtype, device=p.device).reshape(-1, 2)
         return self.norm.xyt(
             xy, torch.full((xy.shape[0],), float(t), dtype=p.dtype, device=p.device)
         )
@@ -269,8 +268,6 @@ class LayeredAtlas(nn.Module):
 
     def psnr(self, clip: Clip) -> torch.Tensor:
         """Reconstruction PSNR (dB) per frame against ``clip`` (the training clip): (T,)."""
-        from vecsketch.atlas.metrics import psnr as _psnr
-
         self._check_clip(clip)
         out = []
         for t in range(self.num_frames):
@@ -280,13 +277,11 @@ class LayeredAtlas(nn.Module):
 
     def mask_iou(self, clip: Clip, threshold: float = 0.5) -> torch.Tensor:
         """IoU of (alpha > threshold) with ``clip.masks`` per frame: (T,)."""
-        from vecsketch.atlas.metrics import mask_iou
-
         self._check_clip(clip)
         if clip.masks is None:
             raise ValueError("mask_iou needs a clip with masks")
         return torch.stack(
-            [mask_iou(self.alpha(t) > threshold, clip.masks[t]) for t in range(self.num_frames)]
+            [_mask_iou(self.alpha(t) > threshold, clip.masks[t]) for t in range(self.num_frames)]
         )
 
     def _check_clip(self, clip: Clip) -> None:
@@ -342,8 +337,6 @@ class LayeredAtlas(nn.Module):
         self, out_dir: str | os.PathLike, clip: Clip | None = None, **kwargs: Any
     ) -> dict[str, Path]:
         """Write the pictures people look at; see :func:`vecsketch.atlas.export.export_atlas`."""
-        from vecsketch.atlas.export import export_atlas
-
         return export_atlas(self, out_dir, clip, **kwargs)
 
 
