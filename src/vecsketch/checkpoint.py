@@ -1,35 +1,125 @@
-"""Crash-safe checkpoint files for long jobs (atlas training, sketch optimisation).
+"""Crash-safe, checksummed checkpoint files for long jobs (atlas training, sketch optimisation).
 
-Files are written to a temporary name and renamed into place, so an interruption while saving
-never leaves a truncated checkpoint behind, and read with ``torch.load(weights_only=True)`` so
-that loading a file never executes code from it.
+Files are written to a temporary name and renamed into place (:mod:`vecsketch.atomic`), so an
+interruption while saving never leaves a truncated checkpoint behind, and read with
+``torch.load(weights_only=True)`` so that loading a file never executes code from it.
+
+A checkpoint file is ``torch.save({"format": "vecsketch.checkpoint/2", "sha256": HEX,
+"payload": BYTES})``: ``BYTES`` is ``torch.save(state)`` as a 1-D uint8 tensor and ``HEX`` its
+SHA-256. ``torch.load`` does not check the zip's CRCs, so without the digest a flipped bit inside
+a tensor would load silently as a wrong number. :func:`load_checkpoint` refuses a file whose digest
+does not match. Files written before the digest existed (a bare ``torch.save(state)``) still
+load, unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
+import re
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from vecsketch._file_errors import describe_content, torch_error_text
 from vecsketch.atomic import atomic_target
+
+__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint"]
+
+#: The ``format`` field of a checksummed checkpoint file.
+FORMAT = "vecsketch.checkpoint/2"
+_FORMAT_PREFIX = "vecsketch.checkpoint/"
+_WRAPPER_KEYS = ("format", "sha256", "payload")
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
-    """Atomically write ``state`` (tensors, numbers, strings, lists, dicts) to ``path``."""
+    """Atomically write ``state`` (tensors, numbers, strings, lists, dicts) to ``path``.
+
+    The file carries the SHA-256 of the serialised state, checked by :func:`load_checkpoint`.
+    """
     path = Path(path)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    # A uint8 tensor, not bytes: pickle protocol 2 would store bytes as a latin-1 string.
+    data = torch.frombuffer(bytearray(payload), dtype=torch.uint8)
+    wrapper = {"format": FORMAT, "sha256": hashlib.sha256(payload).hexdigest(), "payload": data}
     with atomic_target(path) as tmp:
-        torch.save(state, tmp)
+        torch.save(wrapper, tmp)
     return path
 
 
+def _damaged(path: Path, what: str) -> ValueError:
+    return ValueError(f"checkpoint {path} is corrupted: {what}; delete it or restore it")
+
+
+def _torch_load(source: Path | io.BytesIO, path: Path, map_location: Any) -> Any:
+    # Only torch's reader runs inside the try, so whatever it raises (EOFError, KeyError,
+    # UnpicklingError, RuntimeError from the zip reader...) is about the file's contents.
+    try:
+        return torch.load(source, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        if isinstance(source, io.BytesIO):  # the payload passed its checksum: not damage
+            raise ValueError(f"cannot read checkpoint {path}: {torch_error_text(exc)}") from exc
+        reason = describe_content(path, "checkpoint") or (
+            f"it is damaged or not a checkpoint ({torch_error_text(exc)})"
+        )
+        raise ValueError(
+            f"cannot read checkpoint {path}: {reason}; expected a file written by "
+            "vecsketch.checkpoint.save_checkpoint (delete it or restore it)"
+        ) from exc
+
+
+def _is_wrapper(obj: Any) -> bool:
+    # Any one of the three keys marks a checksummed file, so one flipped byte in a key name is
+    # seen as damage instead of being returned as a state without its checksum.
+    if not isinstance(obj, dict):
+        return False
+    fmt = obj.get("format")
+    return (isinstance(fmt, str) and fmt.startswith(_FORMAT_PREFIX)) or any(
+        k in obj for k in _WRAPPER_KEYS[1:]
+    )
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint` without executing any code."""
+    """Read a checkpoint written by :func:`save_checkpoint` without executing any code.
+
+    Args:
+        path: the checkpoint file.
+        map_location: as in ``torch.load`` (where the tensors go).
+
+    Returns:
+        The ``state`` that was saved.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file is empty, truncated, not a checkpoint, or its checksum does not
+            match the contents (one line naming the file and what is wrong).
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # corrupted or foreign file
-        raise ValueError(f"cannot read checkpoint {path}: {exc}") from exc
+    outer = _torch_load(path, path, "cpu")
+    if not _is_wrapper(outer):  # written before checkpoints carried a checksum
+        cpu = map_location is None or str(map_location) == "cpu"
+        return outer if cpu else _torch_load(path, path, map_location)
+    fmt = outer.get("format")
+    if isinstance(fmt, str) and fmt.startswith(_FORMAT_PREFIX) and fmt != FORMAT:
+        raise ValueError(
+            f"cannot read checkpoint {path}: its format is {fmt!r}, this vecsketch reads {FORMAT!r}"
+            " (written by a newer version?)"
+        )
+    if set(outer) != set(_WRAPPER_KEYS) or fmt != FORMAT:
+        raise _damaged(path, f"its header is damaged (keys {sorted(map(str, outer))})")
+    digest, data = outer["sha256"], outer["payload"]
+    if not (isinstance(digest, str) and _HEX64.match(digest)) or not (
+        isinstance(data, torch.Tensor) and data.dtype == torch.uint8 and data.dim() == 1
+    ):
+        raise _damaged(path, "its checksum or payload field is damaged")
+    payload = data.numpy().tobytes()
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise _damaged(path, "its checksum does not match (the file was changed or damaged)")
+    return _torch_load(io.BytesIO(payload), path, map_location)
