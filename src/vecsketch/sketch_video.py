@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,6 +15,7 @@ import numpy as np
 import torch
 
 from vecsketch._checks import require_float, require_positive_int, require_tensor
+from vecsketch._file_errors import describe_content
 from vecsketch.atomic import atomic_target
 from vecsketch.raster import render_strokes
 
@@ -154,32 +158,115 @@ class SketchVideo:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SketchVideo:
-        """Load a file written by :meth:`save` (no code is executed: plain arrays / JSON)."""
+        """Load a file written by :meth:`save` (no code is executed: plain arrays / JSON).
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: the file is empty, truncated, damaged or not a sketch video (one line
+                naming the file and what is wrong).
+        """
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"sketch video file not found: {path}")
+        if path.suffix not in (".npz", ".json"):
+            raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
         try:
-            if path.suffix == ".npz":
-                with np.load(path, allow_pickle=False) as z:
-                    header = json.loads(str(z["header"]))
-                    arrays = {
-                        k: torch.from_numpy(z[k].copy()) for k in ("points", "widths", "colors")
-                    }
-            elif path.suffix == ".json":
-                doc = json.loads(path.read_text())
-                header = doc
-                dtype = getattr(torch, doc.get("dtype", "float32"))
-                arrays = {
-                    k: torch.tensor(doc[k], dtype=torch.float64).to(dtype)
-                    for k in ("points", "widths", "colors")
-                }
-            else:
-                raise ValueError(f"path must end in .npz or .json, got {path.name!r}")
-        except (KeyError, ValueError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: not a vecsketch sketch video ({exc})") from exc
-        if header.get("format") != _FORMAT:
-            raise ValueError(
-                f"{path}: not a vecsketch sketch video (format {header.get('format')!r})"
+            header, arrays = _read_npz(path) if path.suffix == ".npz" else _read_json(path)
+        except _FileProblem as exc:
+            raise ValueError(f"cannot read sketch video {path}: {exc}") from exc
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+            # What numpy, zipfile and json raise for truncated, damaged or foreign files.
+            reason = (
+                describe_content(path, "sketch video", text_format=path.suffix == ".json")
+                or f"it is damaged ({_one_line(exc)})"
             )
-        return cls(arrays["points"], arrays["widths"], arrays["colors"], int(header["height"]),
-                   int(header["width"]), float(header["fps"]), header.get("meta", {}))  # fmt: skip
+            raise ValueError(f"cannot read sketch video {path}: {reason}") from exc
+        try:
+            return cls(arrays["points"], arrays["widths"], arrays["colors"], header["height"],
+                       header["width"], header["fps"], header["meta"])  # fmt: skip
+        except ValueError as exc:  # the constructor's checks of the file's arrays and sizes
+            raise ValueError(f"cannot read sketch video {path}: {exc}") from exc
+
+
+class _FileProblem(Exception):
+    """Raised by the readers below with a phrase saying what is wrong with the file."""
+
+
+_ARRAYS = ("points", "widths", "colors")
+_FLOAT_TYPES = {"float32": torch.float32, "float64": torch.float64}
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _check_header(header: Any) -> dict[str, Any]:
+    """The header's fields, validated; raises _FileProblem."""
+    if not isinstance(header, dict):
+        raise _FileProblem(f"its header is a JSON {type(header).__name__}, expected an object")
+    if header.get("format") != _FORMAT:
+        raise _FileProblem(f"not a vecsketch sketch video (format {header.get('format')!r})")
+    out: dict[str, Any] = {}
+    for key in ("height", "width"):
+        v = header.get(key)
+        whole = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+        if isinstance(v, bool) or not whole or v < 1:
+            raise _FileProblem(f"its header's {key!r} must be a whole number >= 1, got {v!r}")
+        out[key] = int(v)
+    fps = header.get("fps")
+    number = isinstance(fps, (int, float)) and not isinstance(fps, bool)
+    if not (number and math.isfinite(fps) and fps > 0):
+        raise _FileProblem(f"its header's 'fps' must be a number > 0, got {fps!r}")
+    out["fps"] = float(fps)
+    meta = header.get("meta", {})
+    if not isinstance(meta, dict):
+        raise _FileProblem(f"its header's 'meta' must be an object, got {type(meta).__name__}")
+    out["meta"] = meta
+    return out
+
+
+def _check_array(key: str, arr: np.ndarray) -> torch.Tensor:
+    # points must be float32/float64 (the rasterizer's types); widths and colors any float.
+    ok = arr.dtype in (np.float32, np.float64) if key == "points" else arr.dtype.kind == "f"
+    if not ok:
+        raise _FileProblem(f"its {key!r} array has dtype {arr.dtype}, expected floats")
+    return torch.from_numpy(np.array(arr))  # a writable copy
+
+
+def _read_npz(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != _ZIP_MAGIC:
+        raise _FileProblem(
+            describe_content(path, "sketch video")
+            or f"it is not an .npz archive (it begins {head!r}, expected {_ZIP_MAGIC!r})"
+        )
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in ("header", *_ARRAYS) if k not in z.files]
+        if missing:
+            raise _FileProblem(f"it has no {', '.join(repr(k) for k in missing)} array")
+        h = z["header"]
+        if h.dtype.kind != "U" or h.ndim != 0:
+            raise _FileProblem(f"its 'header' array is {h.dtype} {h.shape}, expected a string")
+        header = _check_header(json.loads(str(h)))
+        arrays = {k: _check_array(k, z[k]) for k in _ARRAYS}
+    return header, arrays
+
+
+def _read_json(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    header = _check_header(doc)
+    name = doc.get("dtype", "float32")
+    if name not in _FLOAT_TYPES:
+        raise _FileProblem(f"its 'dtype' must be one of {sorted(_FLOAT_TYPES)}, got {name!r}")
+    arrays = {}
+    for k in _ARRAYS:
+        if k not in doc:
+            raise _FileProblem(f"it has no {k!r} list")
+        try:  # ragged lists, strings or nulls in the numbers
+            arr = np.asarray(doc[k], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise _FileProblem(f"its {k!r} is not an array of numbers ({_one_line(exc)})") from exc
+        arrays[k] = torch.from_numpy(arr).to(_FLOAT_TYPES[name])
+    return header, arrays
