@@ -122,13 +122,65 @@ def test_cache_hit_does_not_recompute(tmp_path, monkeypatch):
     assert len(list((tmp_path / "env" / "flow").glob("*.npz"))) == 1
 
 
-def test_corrupted_cache_is_recomputed(tmp_path):
+def _flip_a_bit(raw: bytes) -> bytes:
+    out = bytearray(raw)
+    out[len(out) // 2] ^= 0x10  # inside an array's data: the zip's CRC-32 no longer matches
+    return bytes(out)
+
+
+def _rewritten(raw: bytes, path, **changes) -> bytes:
+    # A well-formed .npz whose arrays are changed (None drops one).
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    with open(path, "wb") as f:
+        np.savez(f, **{k: v for k, v in arrays.items() if v is not None})
+    return path.read_bytes()
+
+
+CORRUPTIONS = {
+    "zero-bytes": lambda raw, path: b"",
+    "truncated": lambda raw, path: raw[: len(raw) // 2],
+    "truncated-end": lambda raw, path: raw[:-7],
+    "bit-flip": lambda raw, path: _flip_a_bit(raw),
+    "not-a-zip": lambda raw, path: b"broken",
+    "npy": lambda raw, path: b"\x93NUMPY\x01\x00v\x00{'descr': '<f4'}",
+    "html": lambda raw, path: b"<!DOCTYPE html><html></html>",
+    "missing-key": lambda raw, path: _rewritten(raw, path, bm=None),
+    "wrong-shape": lambda raw, path: _rewritten(raw, path, f=np.zeros((1, 2, 16, 15), np.float32)),
+    "wrong-dtype": lambda raw, path: _rewritten(raw, path, fm=np.zeros((1, 1, 16, 16), np.uint8)),
+    "nan-flow": lambda raw, path: _rewritten(
+        raw, path, b=np.full((1, 2, 16, 16), np.nan, np.float32)
+    ),
+    "pickled": lambda raw, path: _rewritten(raw, path, f=np.array([None], dtype=object)),
+}
+
+
+@pytest.mark.parametrize("corrupt", list(CORRUPTIONS))
+def test_corrupted_cache_is_recomputed_and_overwritten(tmp_path, monkeypatch, corrupt):
     frames = _shifted_frames((1.0, 0.0), n=2, h=16, w=16)
+    truth = compute_flow(frames, cache=False)
     compute_flow(frames, cache_dir=tmp_path)
     (path,) = tmp_path.glob("*.npz")
-    path.write_bytes(b"broken")
+    raw = path.read_bytes()
+    path.write_bytes(CORRUPTIONS[corrupt](raw, path))
+    assert path.read_bytes() != raw
+    calls = []
+    real = flow_mod.compute_pair_flows
+    monkeypatch.setattr(flow_mod, "compute_pair_flows", lambda g, m: calls.append(m) or real(g, m))
     f = compute_flow(frames, cache_dir=tmp_path)
-    assert f.forward.shape == (1, 2, 16, 16)
+    assert calls == ["dis"]  # recomputed, not read
+    for got, want in zip(
+        (f.forward, f.backward, f.forward_mask, f.backward_mask),
+        (truth.forward, truth.backward, truth.forward_mask, truth.backward_mask),
+        strict=True,
+    ):
+        assert got.dtype == want.dtype and torch.equal(got, want)
+    with np.load(path) as z:  # overwritten with a good entry...
+        assert np.array_equal(z["f"], truth.forward.numpy())
+        assert np.array_equal(z["bm"], truth.backward_mask.numpy())
+    compute_flow(frames, cache_dir=tmp_path)
+    assert calls == ["dis"]  # ...that the next run reads
 
 
 def test_bad_input():

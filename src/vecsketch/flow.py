@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,6 +153,36 @@ def _cache_key(gray: np.ndarray, method: str, threshold: float) -> str:
     return h.hexdigest()[:32]
 
 
+def _read_cache(path: Path, gray_shape: tuple[int, ...]) -> FlowField | None:
+    """The cached flow of (T, H, W) frames at ``path``; None when absent, damaged or not fitting.
+
+    A damaged entry (truncated, zero bytes, flipped bits, not a zip, missing arrays, wrong shapes
+    or dtypes, non-finite flow) is never an error: the caller recomputes and overwrites it.
+    """
+    t, h, w = gray_shape
+    expected = {
+        "f": ((t - 1, 2, h, w), np.float32),
+        "b": ((t - 1, 2, h, w), np.float32),
+        "fm": ((t - 1, 1, h, w), np.bool_),
+        "bm": ((t - 1, 1, h, w), np.bool_),
+    }
+    try:
+        with open(path, "rb") as f:
+            if f.read(4) != b"PK\x03\x04":  # not an .npz (np.load would try it as .npy/pickle)
+                return None
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in expected}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error):
+        # What numpy and zipfile raise for damaged entries (a bad CRC, a cut-off member...).
+        return None
+    for k, (shape, dtype) in expected.items():
+        if arrays[k].shape != shape or arrays[k].dtype != dtype:
+            return None
+    if not (np.isfinite(arrays["f"]).all() and np.isfinite(arrays["b"]).all()):
+        return None
+    return FlowField(*(torch.from_numpy(arrays[k]) for k in expected))
+
+
 def compute_flow(
     frames: torch.Tensor | Clip,
     *,
@@ -186,12 +218,9 @@ def compute_flow(
     if cache:
         folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         path = folder / f"{_cache_key(gray, method, threshold)}.npz"
-        if path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    return FlowField(*(torch.from_numpy(z[k]) for k in ("f", "b", "fm", "bm")))
-            except (OSError, ValueError, KeyError):
-                pass  # corrupted cache entry: recompute and overwrite it
+        cached = _read_cache(path, gray.shape)
+        if cached is not None:
+            return cached
     fwd_np, bwd_np = compute_pair_flows(gray, method)
     fwd = torch.from_numpy(fwd_np).permute(0, 3, 1, 2).contiguous()
     bwd = torch.from_numpy(bwd_np).permute(0, 3, 1, 2).contiguous()
