@@ -233,6 +233,43 @@ def test_save_load_roundtrip(tmp_path):
         LayeredAtlas.load(tmp_path / "missing.pt")
 
 
+def test_load_refuses_files_that_hold_no_atlas(tmp_path):
+    from vecsketch.checkpoint import save_checkpoint
+
+    atlas = LayeredAtlas(AtlasConfig.default(**TINY), 16, 20, 4)
+    good = atlas.state()
+    path = tmp_path / "a.pt"
+
+    def refused(content, reason):
+        save_checkpoint(path, content) if isinstance(content, dict) else torch.save(content, path)
+        with pytest.raises(ValueError, match=reason) as info:
+            LayeredAtlas.load(path)
+        assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+    refused([1, 2, 3], "it holds a list, expected a dict")
+    refused({"weights": torch.zeros(3)}, "not a vecsketch atlas \\(format None, expected")
+    refused(dict(good, format="vecsketch.atlas/0"), "format 'vecsketch.atlas/0'")
+    refused({k: v for k, v in good.items() if k != "model"}, "lacks \\['model'\\]")
+    refused(dict(good, shape=[4, 16]), "shape must be \\[T, H, W\\] >= 1, got \\[4, 16\\]")
+    refused(dict(good, dtype="os"), "dtype must be one of .*got 'os'")
+    refused(dict(good, config=[1]), "config must be a dict, got list")
+    refused(dict(good, config=dict(good["config"], steps=0)), "steps must be a positive int")
+    wrong = dict(good["model"])
+    key = next(iter(wrong))
+    wrong[key] = torch.zeros(wrong[key].numel() + 1)
+    refused(dict(good, model=wrong), f"weights do not fit its configuration: .*{key}")
+    refused(dict(good, model={}), "weights do not fit its configuration: .*Missing key")
+    # A byte flipped inside a weight of a saved atlas is refused by the checkpoint's checksum.
+    _randomise(atlas).save(path)
+    weight = atlas.state_dict()[key].numpy().tobytes()
+    raw = bytearray(path.read_bytes())
+    assert raw.find(weight) >= 0
+    raw[raw.find(weight) + len(weight) // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="is corrupted: its checksum does not match"):
+        LayeredAtlas.load(path)
+
+
 # ----------------------------------------------------------------------------- metrics
 
 

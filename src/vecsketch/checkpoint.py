@@ -105,7 +105,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
     outer = _torch_load(path, path, "cpu")
     if not _is_wrapper(outer):  # written before checkpoints carried a checksum
         cpu = map_location is None or str(map_location) == "cpu"
-        return outer if cpu else _torch_load(path, path, map_location)
+        return _state(path, outer if cpu else _torch_load(path, path, map_location))
     fmt = outer.get("format")
     if isinstance(fmt, str) and fmt.startswith(_FORMAT_PREFIX) and fmt != FORMAT:
         raise ValueError(
@@ -122,4 +122,12 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
     payload = data.numpy().tobytes()
     if hashlib.sha256(payload).hexdigest() != digest:
         raise _damaged(path, "its checksum does not match (the file was changed or damaged)")
-    return _torch_load(io.BytesIO(payload), path, map_location)
+    return _state(path, _torch_load(io.BytesIO(payload), path, map_location))
+
+
+def _state(path: Path, state: Any) -> dict[str, Any]:
+    if not isinstance(state, dict):  # save_checkpoint only writes dicts
+        raise ValueError(
+            f"cannot read checkpoint {path}: it holds a {type(state).__name__}, expected a dict"
+        )
+    return state

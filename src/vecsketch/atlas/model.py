@@ -318,18 +318,60 @@ class LayeredAtlas(nn.Module):
 
     @classmethod
     def from_state(cls, state: dict[str, Any], map_location: Any = "cpu") -> LayeredAtlas:
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise ValueError(f"not a vecsketch atlas (format {state.get('format')!r})")
-        t, h, w = state["shape"]
-        atlas = cls(AtlasConfig.from_dict(state["config"]), h, w, t)
-        atlas = atlas.to(getattr(torch, state.get("dtype", "float32")))
-        atlas.load_state_dict(state["model"])
-        atlas.info = dict(state.get("info", {}))
+        """Rebuild an atlas from :meth:`state` (as stored by :meth:`save`).
+
+        Raises:
+            ValueError: ``state`` is not an atlas state (not a dict, another format, missing or
+                malformed fields, weights that do not fit the configuration).
+        """
+        if not isinstance(state, dict):
+            raise ValueError(
+                f"not a vecsketch atlas: it holds a {type(state).__name__}, expected a dict "
+                f"with format {FORMAT!r}"
+            )
+        if state.get("format") != FORMAT:
+            raise ValueError(
+                f"not a vecsketch atlas (format {state.get('format')!r}, expected {FORMAT!r})"
+            )
+        missing = [k for k in ("config", "shape", "model") if k not in state]
+        if missing:
+            raise ValueError(f"the atlas state lacks {missing}")
+        shape = state["shape"]
+        if not (
+            isinstance(shape, (list, tuple))
+            and len(shape) == 3
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in shape)
+        ):
+            raise ValueError(f"the atlas state's shape must be [T, H, W] >= 1, got {shape!r}")
+        dtype, dtypes = state.get("dtype", "float32"), ("float32", "float64", "float16", "bfloat16")
+        if dtype not in dtypes:
+            raise ValueError(f"the atlas state's dtype must be one of {dtypes}, got {dtype!r}")
+        config, model, info = state["config"], state["model"], state.get("info", {})
+        for name, value in (("config", config), ("model", model), ("info", info)):
+            if not isinstance(value, dict):
+                raise ValueError(
+                    f"the atlas state's {name} must be a dict, got {type(value).__name__}"
+                )
+        t, h, w = shape
+        atlas = cls(AtlasConfig.from_dict(config), h, w, t).to(getattr(torch, dtype))
+        try:
+            atlas.load_state_dict(model)
+        except RuntimeError as exc:  # torch's report of missing/unexpected keys or wrong shapes
+            text = " ".join(str(exc).split())
+            raise ValueError(f"the atlas weights do not fit its configuration: {text}") from exc
+        atlas.info = dict(info)
         return atlas.to(map_location).eval()
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location: Any = "cpu") -> LayeredAtlas:
-        """Read an atlas written by :meth:`save` (``torch.load(weights_only=True)``)."""
+        """Read an atlas written by :meth:`save` (``torch.load(weights_only=True)``).
+
+        Also reads the atlas out of a training checkpoint (:func:`vecsketch.atlas.fit_atlas`).
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: the file is damaged or holds no atlas (one line naming the file).
+        """
         state = load_checkpoint(path, map_location="cpu")
         if "atlas" in state and state.get("format") != FORMAT:  # a training checkpoint
             state = state["atlas"]
