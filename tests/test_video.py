@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
-from vecsketch.video import Clip, load_clip, mask_square, write_image, write_video
+from vecsketch import video as video_mod
+from vecsketch.video import Clip, load_clip, mask_square, read_image, write_image, write_video
 
 
 def _frames(n: int, h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -170,6 +174,72 @@ def test_unreadable_frame(tmp_path):
     (tmp_path / "f" / "00001.png").write_bytes(b"not a png")
     with pytest.raises(ValueError, match="cannot read image .*00001.png"):
         load_clip(tmp_path / "f")
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height RGB pixels, with almost no pixel data: what a
+    decompression bomb looks like to a reader before it decodes."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+            + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))  # fmt: skip
+
+
+# Pillow raises above twice its limit (the first) and only warns between (the second); both are
+# refused with the pixel count and vecsketch's limit.
+BOMBS = {
+    "100000x100000": (100_000, 100_000, "has 10,000,000,000 pixels"),
+    "10000x9000": (10_000, 9_000, "is 10000x9000 = 90,000,000 pixels"),
+}
+LIMIT = "more than the limit of 89,478,485 \\(vecsketch.video.MAX_IMAGE_PIXELS\\)"
+
+
+@pytest.mark.parametrize("bomb", list(BOMBS))
+def test_decompression_bomb_frames_masks_and_images_are_refused(tmp_path, bomb):
+    w, h, size = BOMBS[bomb]
+    assert w * h > video_mod.MAX_IMAGE_PIXELS
+    _write_folder(tmp_path / "f", _frames(2, 8, 8))
+    (tmp_path / "f" / "00001.png").write_bytes(_png_header_only(w, h))
+    with pytest.raises(ValueError, match=f"image .*00001.png {size}, {LIMIT}"):
+        load_clip(tmp_path / "f")
+    _write_folder(tmp_path / "g", _frames(2, 8, 8))
+    _write_masks(tmp_path / "m", np.ones((2, 8, 8), bool))
+    (tmp_path / "m" / "00000.png").write_bytes(_png_header_only(w, h))
+    with pytest.raises(ValueError, match=f"mask .*00000.png {size}, {LIMIT}"):
+        load_clip(tmp_path / "g", tmp_path / "m")
+    single = tmp_path / "still.png"  # one picture as the source goes to OpenCV otherwise
+    single.write_bytes(_png_header_only(w, h))
+    with pytest.raises(ValueError, match=f"image .*still.png {size}, {LIMIT}"):
+        load_clip(single)
+    with pytest.raises(ValueError, match=f"image .*still.png {size}, {LIMIT}"):
+        read_image(single)  # backgrounds
+
+
+def test_video_frames_over_the_limit_are_refused_before_decoding(tmp_path, monkeypatch):
+    frames = torch.rand(2, 3, 24, 32)
+    path = write_video(tmp_path / "v.mp4", frames, fps=5)
+    monkeypatch.setattr(video_mod, "MAX_IMAGE_PIXELS", 32 * 24 - 1)
+    with pytest.raises(ValueError, match="video .*v.mp4 is 32x24 = 768 pixels, more than"):
+        load_clip(path)
+    monkeypatch.setattr(video_mod, "MAX_IMAGE_PIXELS", 32 * 24)
+    assert load_clip(path).frames.shape == (2, 3, 24, 32)
+
+
+def test_read_image(tmp_path):
+    rgb = _frames(1, 6, 7)[0]
+    Image.fromarray(np.dstack([rgb, np.full((6, 7), 9, np.uint8)])).save(tmp_path / "a.png")
+    img = read_image(tmp_path / "a.png")  # RGBA: alpha dropped
+    assert img.shape == (3, 6, 7) and img.dtype == torch.float32
+    assert torch.equal(img, torch.from_numpy(rgb).permute(2, 0, 1).float() / 255)
+    (tmp_path / "cut.png").write_bytes((tmp_path / "a.png").read_bytes()[:60])
+    with pytest.raises(ValueError, match="cannot read image .*cut.png"):
+        read_image(tmp_path / "cut.png")
+    with pytest.raises(FileNotFoundError, match="image not found"):
+        read_image(tmp_path / "absent.png")
 
 
 def test_unreadable_video(tmp_path):

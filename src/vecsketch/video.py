@@ -12,18 +12,26 @@ masks ``(T, 1, H, W)`` bool, pixel (i, j) has its centre at (x, y) = (j + 0.5, i
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Sequence
+import re
+import warnings
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
+from vecsketch.atomic import atomic_target
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 DEFAULT_FPS = 24.0
+#: Largest picture read (frame, mask, background, video frame), in pixels (width x height), as
+#: Pillow's default: a file whose header claims more is refused before anything is decoded.
+MAX_IMAGE_PIXELS = 89_478_485
 
 
 @dataclass
@@ -122,25 +130,62 @@ def _list_images(folder: Path, what: str) -> list[Path]:
     return files
 
 
-def _read_rgb(path: Path) -> np.ndarray:
+class _ImageTooLarge(ValueError):
+    """A picture whose header claims more than MAX_IMAGE_PIXELS."""
+
+
+def _too_large(what: str, path: Path, pixels: int, size: str = "") -> ValueError:
+    return _ImageTooLarge(
+        f"{what} {path} {size or 'has'} {pixels:,} pixels, more than the limit of "
+        f"{MAX_IMAGE_PIXELS:,} (vecsketch.video.MAX_IMAGE_PIXELS): refused before decoding "
+        "(a decompression bomb, or far too large a picture: resize it first)"
+    )
+
+
+def _check_pixels(what: str, path: Path, width: int, height: int) -> None:
+    if width * height > MAX_IMAGE_PIXELS:
+        raise _too_large(what, path, width * height, f"is {width}x{height} =")
+
+
+@contextlib.contextmanager
+def _open_image(path: Path, what: str) -> Iterator[Any]:
+    """Pillow's image at ``path``, its size checked against MAX_IMAGE_PIXELS before decoding.
+
+    Errors from opening or decoding it (not an image, truncated, too large) become one-line
+    ``ValueError``s naming the file.
+    """
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+        with warnings.catch_warnings():
+            # Pillow warns above its own limit and raises above twice it; the check below
+            # applies ours, so the warning would only repeat it.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
+    except Image.DecompressionBombError as exc:
+        found = re.search(r"\((\d+) pixels\)", str(exc))
+        if found is None:
+            raise ValueError(f"cannot read {what} {path}: {exc}") from exc
+        raise _too_large(what, path, int(found.group(1))) from exc
     except (UnidentifiedImageError, OSError) as exc:
-        raise ValueError(f"cannot read image {path}: {exc}") from exc
+        raise ValueError(f"cannot read {what} {path}: {exc}") from exc
+    with im:
+        _check_pixels(what, path, *im.size)
+        try:
+            yield im
+        except (OSError, Image.DecompressionBombError) as exc:  # truncated or damaged data
+            raise ValueError(f"cannot read {what} {path}: {exc}") from exc
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    with _open_image(path, "image") as im:
+        return np.asarray(im.convert("RGB"))
 
 
 def _read_mask(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            arr = np.asarray(im)
-            mode = im.mode
-    except (UnidentifiedImageError, OSError) as exc:
-        raise ValueError(f"cannot read mask {path}: {exc}") from exc
+    with _open_image(path, "mask") as im:
+        arr = np.asarray(im)
+        mode = im.mode
     if arr.dtype != np.uint8 and mode not in ("1", "P"):
         raise ValueError(f"mask {path} must be an 8-bit image, got mode {mode} dtype {arr.dtype}")
     if mode == "P":  # palette masks (DAVIS style): index 0 = background
@@ -155,6 +200,14 @@ def _read_mask(path: Path) -> np.ndarray:
 def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
     """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
     cv2 = _cv2()
+    if path.suffix.lower() in IMAGE_EXTENSIONS:  # one picture: Pillow reads its size cheaply
+        try:
+            with _open_image(path, "image"):
+                pass
+        except _ImageTooLarge:
+            raise
+        except ValueError:
+            pass  # a picture Pillow cannot open may still be one OpenCV decodes
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ValueError(f"cannot open video {path} (OpenCV could not decode it)")
@@ -162,6 +215,9 @@ def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], f
     frames: list[np.ndarray] = []
     count = 0
     try:
+        # Refused before decoding: FFmpeg would allocate whatever the header claims.
+        size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        _check_pixels("video", path, *size)
         while True:
             ok, bgr = cap.read()
             if not ok:
@@ -392,7 +448,6 @@ def write_video(path: str | os.PathLike, frames: torch.Tensor, fps: float = DEFA
             f"frames must have shape (T, 3, H, W) or (T, 1, H, W), got {describe(frames)}"
         )
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arr = to_uint8(frames)
     if arr.shape[-1] == 1:
         arr = np.repeat(arr, 3, axis=-1)
@@ -400,14 +455,15 @@ def write_video(path: str | os.PathLike, frames: torch.Tensor, fps: float = DEFA
     fourcc = cv2.VideoWriter_fourcc(
         *("mp4v" if path.suffix.lower() in (".mp4", ".m4v", ".mov") else "MJPG")
     )
-    writer = cv2.VideoWriter(str(path), fourcc, float(fps), (w, h))
-    if not writer.isOpened():
-        raise ValueError(f"cannot open a video writer for {path}")
-    try:
-        for im in arr:
-            writer.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
+    with atomic_target(path) as tmp:  # the temporary keeps the suffix OpenCV picks by
+        writer = cv2.VideoWriter(str(tmp), fourcc, float(fps), (w, h))
+        if not writer.isOpened():
+            raise ValueError(f"cannot open a video writer for {path}")
+        try:
+            for im in arr:
+                writer.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+        finally:
+            writer.release()
     return path
 
 
@@ -421,7 +477,22 @@ def write_image(path: str | os.PathLike, image: torch.Tensor) -> Path:
             f"image must have shape (C, H, W) with C in (1, 3, 4), got {describe(image)}"
         )
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arr = to_uint8(image)
-    Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr).save(path)
+    with atomic_target(path) as tmp:  # the temporary keeps the suffix Pillow picks by
+        Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr).save(tmp)
     return path
+
+
+def read_image(path: str | os.PathLike) -> torch.Tensor:
+    """Read one picture as RGB: (3, H, W) float32 in [0, 1] (alpha dropped, palettes expanded).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not an image, truncated, or larger than :data:`MAX_IMAGE_PIXELS` (refused
+            before decoding).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    arr = _read_rgb(path).astype(np.float32) / 255.0
+    return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
