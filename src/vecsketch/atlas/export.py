@@ -10,6 +10,9 @@
   lands (alpha > 0.5), checkerboard elsewhere;
 - ``frame_XXXX_reconstruction.png`` / ``frame_XXXX_alpha.png`` for a few frames;
 - ``psnr.json``: per-frame PSNR (and mask IoU) when the clip is given.
+
+Every file is written atomically (:mod:`vecsketch.atomic`): an interrupted export leaves the
+previous version of each file, never a shortened one.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 import torch
 
 from vecsketch.atlas.model import LayeredAtlas
+from vecsketch.atomic import write_text_atomic
 from vecsketch.video import Clip, write_image, write_video
 
 
@@ -122,7 +126,5 @@ def export_atlas(
         report = {"psnr": [float(v) for v in atlas.psnr(clip)]}
         if clip.masks is not None:
             report["mask_iou"] = [float(v) for v in atlas.mask_iou(clip)]
-        path = out / "psnr.json"
-        path.write_text(json.dumps(report, indent=1))
-        written["psnr.json"] = path
+        written["psnr.json"] = write_text_atomic(out / "psnr.json", json.dumps(report, indent=1))
     return written
