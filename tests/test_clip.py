@@ -13,6 +13,8 @@ import copy
 import io
 import os
 import pickle
+import re
+import struct
 import warnings
 import zipfile
 from pathlib import Path
@@ -38,6 +40,7 @@ from vecsketch.clip import (
     resolve_weights_path,
     visual_from_state_dict,
 )
+from vecsketch.clip.archive import is_torchscript_archive
 from vecsketch.clip.tower import resize_positional_embedding
 
 PUBLISHED_PARAMS = {
@@ -599,6 +602,94 @@ def test_loader_rejects_foreign_or_incomplete_state_dicts(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read CLIP weights"):
         load_visual(bad)
+
+
+# -- the format comes from the contents, errors say what the file is -------------------------
+
+
+@pytest.mark.parametrize(
+    "fmt, name",
+    [("open_clip", "code.pt"), ("openai", "code.pt"), ("open_clip", "code"),
+     ("visual_only", "constants.pt"), ("torchscript", "code.pt"), ("torchscript", "weights.bin")],
+)  # fmt: skip
+def test_format_is_read_from_the_contents_never_the_name(fmt, name, tmp_path):
+    # torch.save names the archive's top folder after the file: code.pt holds code/data.pkl.
+    tower = tiny("resnet")
+    path = tmp_path / name
+    _write(fmt, tower, path, half=False)
+    assert is_torchscript_archive(path) == (fmt == "torchscript")
+    loaded = load_visual(path)
+    assert loaded.config == tower.config
+    assert_same_state(loaded, tower.state_dict())
+
+
+CLIP_EXPECTED = (
+    "expected a CLIP checkpoint \\(OpenAI .pt TorchScript archive or a state dict / open_clip "
+    "checkpoint\\)$"
+)
+
+
+def _truncated(tmp_path: Path) -> bytes:
+    _write("openai", tiny("resnet"), tmp_path / "whole.pt", half=False)
+    raw = (tmp_path / "whole.pt").read_bytes()
+    return raw[: len(raw) // 2]
+
+
+def _flipped_in_data_pkl(tmp_path: Path) -> bytes:
+    """A TorchScript archive with one bit flipped inside its data.pkl (the zip CRC fails)."""
+    path = tmp_path / "ts.pt"
+    _save_torchscript(tiny("resnet"), path, half=False)
+    info = zipfile.ZipFile(path).getinfo("ts/data.pkl")
+    raw = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack_from("<HH", raw, info.header_offset + 26)
+    start = info.header_offset + 30 + name_len + extra_len  # the member's stored bytes
+    raw[start + info.compress_size // 2] ^= 0x01
+    return bytes(raw)
+
+
+BAD_FILES = {
+    "empty": (lambda tmp: b"", "the file is empty \\(0 bytes\\)"),
+    "text": (lambda tmp: b"version https://git-lfs.github.com/spec/v1\noid sha256:ab\n",
+             "the file is text, not a checkpoint \\(it begins 'version https://git-lfs"),
+    "html": (lambda tmp: b"<!DOCTYPE html>\n<html><head><title>Error 404</title></head></html>",
+             "this looks like an HTML page, not a checkpoint \\(a failed download\\?\\)"),
+    "html-lower": (lambda tmp: b"  <html lang=en><body>Access denied</body></html>",
+                   "this looks like an HTML page"),
+    "binary": (lambda tmp: bytes(range(1, 256)) * 4,
+               "it is damaged or not a checkpoint \\(Unsupported operand"),
+    "truncated": (_truncated, "it is damaged or not a checkpoint \\(PytorchStreamReader"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", list(BAD_FILES))
+def test_bad_weights_files_say_what_the_file_is_and_what_was_expected(kind, tmp_path, monkeypatch):
+    make, reason = BAD_FILES[kind]
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    path = folder / "RN101.pt"  # e.g. a failed download saved under the published name
+    path.write_bytes(make(tmp_path))
+    monkeypatch.setenv(WEIGHTS_ENV_VAR, str(folder))
+    with pytest.raises(ValueError) as info:
+        load_visual(name="RN101")
+    msg = str(info.value)
+    assert re.match(f"cannot read CLIP weights {re.escape(str(path))}: {reason}.*; {CLIP_EXPECTED}",
+                    msg), msg  # fmt: skip
+    assert "\n" not in msg
+    assert "weights_only" not in msg and "safe_globals" not in msg  # never suggest unsafe loading
+
+
+def test_damaged_torchscript_archives_are_value_errors(tmp_path):
+    path = tmp_path / "RN50.pt"
+    path.write_bytes(_flipped_in_data_pkl(tmp_path))
+    with pytest.raises(
+        ValueError, match="is a damaged zip archive: Bad CRC-32 for file 'ts/data.pkl'"
+    ):
+        load_visual(path)
+    _save_torchscript(tiny("vit"), path, half=False)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) - 40])  # the end of the central directory cut off
+    with pytest.raises(ValueError, match="cannot read CLIP weights .*it is damaged"):
+        load_visual(path)
 
 
 # -- security ---------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import os
 import pickle
 import re
 import zipfile
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -197,16 +198,28 @@ def _rebuild_parameter(data: Any, requires_grad: bool = False, backward_hooks: A
 
 
 def is_torchscript_archive(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a zip in the TorchScript layout (has ``constants.pkl`` or ``code/``).
+    """True when ``path`` is a zip in the TorchScript layout (``constants.pkl`` or ``code/``).
 
     Checked before anything else touches the file: ``torch.load`` would hand such an archive to
-    ``torch.jit.load``.
+    ``torch.jit.load``. Decided from the archive's contents, never from the file's name: the
+    members are looked at relative to the archive's top folder, which ``torch.save`` and
+    ``torch.jit.save`` both name after the file (a state dict saved as ``code.pt`` holds
+    ``code/data.pkl``; a TorchScript archive ``code.pt`` holds ``code/code/...``). A damaged zip
+    is not one (``torch.load`` then reports the damage).
     """
-    if not zipfile.is_zipfile(path):
+    try:
+        if not zipfile.is_zipfile(path):
+            return False
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+    except (zipfile.BadZipFile, OSError, EOFError):
         return False
-    with zipfile.ZipFile(path) as zf:
-        names = zf.namelist()
-    return any(n.endswith("constants.pkl") or "/code/" in n or n.startswith("code/") for n in names)
+    members = set(names)
+    tops = {n.split("/", 1)[0] for n in names if n.count("/") == 1 and n.endswith("/data.pkl")}
+    return any(
+        f"{top}/constants.pkl" in members or any(n.startswith(f"{top}/code/") for n in names)
+        for top in tops
+    )
 
 
 def _collect(obj: Any, prefix: str, out: dict[str, torch.Tensor], seen: set[int]) -> None:
@@ -251,6 +264,13 @@ def read_torchscript_state_dict(path: str | os.PathLike) -> dict[str, torch.Tens
     source = str(path)
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{source} is not a TorchScript archive (not a zip file)")
+    try:
+        return _read_archive(path, source)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:  # a damaged zip
+        raise ValueError(f"{source} is a damaged zip archive: {exc}") from exc
+
+
+def _read_archive(path: Path, source: str) -> dict[str, torch.Tensor]:
     with zipfile.ZipFile(path) as zf:
         pickles = [n for n in zf.namelist() if n == "data.pkl" or n.endswith("/data.pkl")]
         # The archive's own top folder; nested data.pkl files (if any) are not the model.

@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from .._file_errors import describe_content, torch_error_text
 from .archive import UnsafeCheckpointError, is_torchscript_archive, read_torchscript_state_dict
 from .resnet import RESNET_CONFIGS, ModifiedResNet
 from .tower import VisualTower
@@ -156,7 +157,18 @@ def resolve_weights_path(path: str | os.PathLike | None = None, *, name: str | N
     )
 
 
+# What a CLIP weights file should be, for error messages.
+_EXPECTED_FILE = (
+    "expected a CLIP checkpoint (OpenAI .pt TorchScript archive or a state dict / open_clip "
+    "checkpoint)"
+)
+
+
 def _read_weights_file(path: Path) -> Any:
+    # The format is decided from the contents (zip layout, pickle), never from the file name.
+    obvious = describe_content(path, "checkpoint")  # empty, an HTML page, text
+    if obvious is not None:
+        raise ValueError(f"cannot read CLIP weights {path}: {obvious}; {_EXPECTED_FILE}")
     if is_torchscript_archive(path):
         return read_torchscript_state_dict(path)
     try:
@@ -175,9 +187,17 @@ def _read_weights_file(path: Path) -> Any:
                 "model saved with torch.save(model); it was not loaded. Only state dicts are "
                 "loaded: re-save it with torch.save(model.state_dict(), path)."
             ) from exc
-        raise ValueError(f"cannot read CLIP weights {path}: {exc}") from exc
-    except Exception as exc:  # truncated, corrupted or foreign file
-        raise ValueError(f"cannot read CLIP weights {path}: {exc}") from exc
+        raise _unreadable(path, exc) from exc
+    except Exception as exc:  # only torch's reader ran: truncated, corrupted or foreign file
+        raise _unreadable(path, exc) from exc
+
+
+def _unreadable(path: Path, exc: BaseException) -> ValueError:
+    # torch_error_text drops torch's advice to retry with weights_only=False.
+    return ValueError(
+        f"cannot read CLIP weights {path}: it is damaged or not a checkpoint "
+        f"({torch_error_text(exc)}); {_EXPECTED_FILE}"
+    )
 
 
 def _visual_tensors(obj: Any, source: str) -> dict[str, torch.Tensor]:
