@@ -20,6 +20,7 @@ from vecsketch.atlas import (
 from vecsketch.atlas import losses as L
 from vecsketch.atlas.coords import Normalizer
 from vecsketch.atlas.init import affine_from_flow, fit_affine
+from vecsketch.checkpoint import load_checkpoint, save_checkpoint
 from vecsketch.data import synthetic_clip
 from vecsketch.flow import FlowField
 from vecsketch.video import Clip
@@ -234,8 +235,6 @@ def test_save_load_roundtrip(tmp_path):
 
 
 def test_load_refuses_files_that_hold_no_atlas(tmp_path):
-    from vecsketch.checkpoint import save_checkpoint
-
     atlas = LayeredAtlas(AtlasConfig.default(**TINY), 16, 20, 4)
     good = atlas.state()
     path = tmp_path / "a.pt"
@@ -394,7 +393,7 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tiny_clip, tmp_p
 
     with pytest.raises(KeyboardInterrupt):
         _fit(tiny_clip, 40, checkpoint_dir=tmp_path, callback=stop_at_25)
-    ckpt = torch.load(tmp_path / "atlas_train.pt", weights_only=True)
+    ckpt = load_checkpoint(tmp_path / "atlas_train.pt")  # checksummed: not a bare torch.save
     assert ckpt["step"] == 25  # the interrupted step was saved, nothing lost
     resumed = _fit(tiny_clip, 40, checkpoint_dir=tmp_path, resume=True)
     assert resumed.info["steps"] == 40
