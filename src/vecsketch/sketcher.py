@@ -57,13 +57,22 @@ class SketchConfig:
         width_rule: apply sc_t = (sum D^t / max_i sum D^i)^(1/gamma) (False: constant width).
         gamma, width_method: the width rule's exponent and "paper" | "reference" variant.
         lr: Adam learning rate on the control points, pixels per step (paper: 1.0).
+        lr_final: the learning rate decays (cosine) to ``lr * lr_final`` over the main phase;
+            the refinement runs at that final rate. Adam moves every point by about the rate
+            per step, so a constant 1 px leaves the points trembling by about a pixel around
+            their optimum, frame by frame: the decay lets them settle (1.0: constant, the
+            paper's).
         frames_per_step: frames rendered and compared per step (None = all; reference: 22/49).
             The one knob for it: the sketcher picks the frames and hands the semantic loss
             exactly those.
         frames_per_chunk: evaluate a step's frames in chunks of this many, with a backward per
             chunk (gradients accumulate on the points; the result equals the unchunked step):
             peak memory then follows the chunk, not the step. None: one chunk.
-        init_step: random-walk step of the initial control points, fraction of the canvas.
+        init: where strokes start and their first shape: ``"contours"`` (saliency x contours -
+            the silhouette and the object's main edges - and straight strokes along them) or
+            ``"paper"`` (saliency x (1 - XDoG) and random walks, CLIPasso's).
+        stroke_length: initial stroke length with ``init="contours"``, fraction of the canvas.
+        init_step: random-walk step with ``init="paper"``, fraction of the canvas.
         temperature: softmax temperature of the point sampling (CLIPasso: 0.3).
         track_init: propagate the sampled strokes to every frame along the optical flow before
             the warm-up (:func:`~vecsketch.init.track_strokes`); False: the paper's copies.
@@ -113,8 +122,11 @@ class SketchConfig:
     region_margin: float = 2.0
     w_shape: float = 0.0
     lr: float = 1.0
+    lr_final: float = 0.1
     frames_per_step: int | None = 4
     frames_per_chunk: int | None = None
+    init: str = "contours"
+    stroke_length: float = 0.08
     init_step: float = 0.025
     temperature: float = 0.3
     track_init: bool = True
@@ -141,7 +153,7 @@ class SketchConfig:
         for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
             if getattr(self, name) is not None:
                 require_positive_int(name, getattr(self, name))
-        for name in ("width", "lr", "gamma", "init_step", "temperature"):
+        for name in ("width", "lr", "lr_final", "gamma", "init_step", "temperature", "stroke_length"):
             _require_number(name, getattr(self, name), positive=True)
         for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin"):
             _require_number(name, getattr(self, name), positive=False)
@@ -155,6 +167,10 @@ class SketchConfig:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.atlas_preset not in ("default", "nla"):
             raise ValueError(f"atlas_preset must be 'default' or 'nla', got {self.atlas_preset!r}")
+        if self.lr_final > 1:
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
+        if self.init not in ("contours", "paper"):
+            raise ValueError(f"init must be 'contours' or 'paper', got {self.init!r}")
         if self.flow_method not in ("dis", "farneback"):
             raise ValueError(f"flow_method must be 'dis' or 'farneback', got {self.flow_method!r}")
         if self.atlas_seconds is not None:
@@ -402,7 +418,8 @@ class VideoSketcher:
         )
 
         c = self.config
-        kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step)
+        kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step,
+                  kind=c.init, length=c.stroke_length)  # fmt: skip
         if c.frame_wise:
             points = framewise_init(frames, c.num_strokes, **kw)
             source = None
@@ -569,6 +586,7 @@ class VideoSketcher:
             colors=colors,
             frames_per_step=c.frames_per_step,
             frames_per_chunk=c.frames_per_chunk,
+            masks=masks,
         )
         # Each phase continues from its own count of finished steps, so a resumed run may also
         # raise either budget.
@@ -622,6 +640,11 @@ class VideoSketcher:
             raise ValueError(f"cannot resume from {path}: it was made for a {state.get('shape')} "
                              f"clip, this one is {list(shape)}")  # fmt: skip
 
+    def _lr_factor(self, step: int, total: int) -> float:
+        """Cosine decay from 1 to ``lr_final`` over the main phase's ``total`` steps."""
+        f = self.config.lr_final
+        return f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * step / max(total - 1, 1)))
+
     def _snapshot(self, state, phase, step, points, opt, g):
         """Record a finished step in ``state`` (copies: a later interruption cannot corrupt it)."""
         state["done"] = dict(state["done"], **{phase: step})
@@ -645,6 +668,8 @@ class VideoSketcher:
         clamp_lo = torch.tensor([-0.1 * W, -0.1 * H], dtype=points.dtype, device=points.device)
         clamp_hi = torch.tensor([1.1 * W, 1.1 * H], dtype=points.dtype, device=points.device)
         for step in range(first, total):
+            for group in opt.param_groups:
+                group["lr"] = c.lr * (self._lr_factor(step, total) if with_frames else c.lr_final)
             opt.zero_grad(set_to_none=True)
             logs, timing = run(points, step, g, with_frames)
             if not math.isfinite(logs["total"]):
@@ -707,6 +732,7 @@ class _Step:
     colors: torch.Tensor
     frames_per_step: int | None
     frames_per_chunk: int | None
+    masks: torch.Tensor | None = None
     process_group: Any = None
 
     def select(self, num_frames: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -730,7 +756,7 @@ class _Step:
         res = backward_step(ctx, frame_loss=frame_loss, point_loss=self.point_loss,
                             render=lambda idx: self.render(points, idx), targets=self.targets,
                             frames=sel, seeds=seeds, frames_per_chunk=self.frames_per_chunk,
-                            process_group=self.process_group)  # fmt: skip
+                            process_group=self.process_group, masks=self.masks)  # fmt: skip
         sec = res.seconds
         timing = dict(render=sec["render"], semantic=sec["frames"], consistency=sec["points"],
                       backward=sec["backward"] + sec["reduce"], optimizer=0.0)  # fmt: skip

@@ -22,6 +22,7 @@ import math
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from vecsketch._checks import (
@@ -33,11 +34,24 @@ from vecsketch._checks import (
     require_tensor,
     same_device,
 )
+from vecsketch.imaging import gaussian_blur
 from vecsketch.init.saliency import clip_saliency, fallback_saliency
 from vecsketch.init.sampling import sample_points
 from vecsketch.init.xdog import xdog
 
-__all__ = ["random_walk_strokes", "stroke_probability", "cross_frame_init", "framewise_init"]
+__all__ = [
+    "random_walk_strokes",
+    "tangent_strokes",
+    "contour_tangents",
+    "stroke_probability",
+    "cross_frame_init",
+    "framewise_init",
+]
+
+#: Where strokes start and how they are shaped: ``"paper"`` - saliency x (1 - XDoG) and random
+#: walks (CLIPasso, the paper); ``"contours"`` - saliency x contours (the silhouette and the
+#: object's main edges, :func:`~vecsketch.losses.contour_map`) and straight strokes along them.
+INIT_KINDS = ("paper", "contours")
 
 SaliencyLike = (
     torch.Tensor | nn.Module | Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor] | None
@@ -79,6 +93,59 @@ def random_walk_strokes(
     return torch.cat([starts[:, None], starts[:, None] + walk], dim=1)
 
 
+def tangent_strokes(
+    starts: torch.Tensor, tangents: torch.Tensor, length: float | torch.Tensor
+) -> torch.Tensor:
+    """Straight cubic strokes centred on ``starts`` along ``tangents``, control points evenly
+    spaced: ``P_k = start + (k / 3 - 1 / 2) * length * tangent``.
+
+    Args:
+        starts: (N, 2) float, pixels.
+        tangents: (N, 2) unit directions.
+        length: stroke length in pixels (a number or an (N,) tensor).
+    Returns:
+        (N, 4, 2), starts' dtype and device.
+    """
+    starts = require_float("starts", require_tensor("starts", starts))
+    require_shape("starts", starts, (None, 2), "(N, 2)")
+    require_shape("tangents", tangents, (starts.shape[0], 2), f"({starts.shape[0]}, 2)")
+    k = torch.arange(4, dtype=starts.dtype, device=starts.device) / 3.0 - 0.5
+    length = torch.as_tensor(length, dtype=starts.dtype, device=starts.device).reshape(-1, 1, 1)
+    return starts[:, None] + k[None, :, None] * length * tangents.to(starts.dtype)[:, None]
+
+
+def contour_tangents(
+    contours: torch.Tensor, frames: torch.Tensor, xy: torch.Tensor, *, sigma: float = 2.0
+) -> torch.Tensor:
+    """Direction of the contour through each point: the structure tensor's minor eigenvector.
+
+    ``J = G_sigma * (grad C grad C^T)`` of the contour map ``C`` of the point's frame, read at
+    the point; the tangent is the eigenvector of J's smaller eigenvalue (across the gradient).
+
+    Args:
+        contours: (T, 1, H, W) contour maps in [0, 1].
+        frames: (M,) int64 frame of each point.
+        xy: (M, 2) pixels.
+        sigma: integration scale, pixels.
+    Returns:
+        (M, 2) unit vectors (x right, y down); (1, 0) where the map is flat.
+    """
+    c = gaussian_blur(contours.to(xy.dtype), 1.0)
+    p = F.pad(c, (1, 1, 1, 1), mode="replicate")
+    gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
+    gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])
+    j = gaussian_blur(torch.cat([gx * gx, gx * gy, gy * gy], 1), sigma)  # (T, 3, H, W)
+    h, w = c.shape[-2:]
+    col = xy[:, 0].floor().long().clamp(0, w - 1)
+    row = xy[:, 1].floor().long().clamp(0, h - 1)
+    a, b, d = (j[frames, i, row, col] for i in range(3))
+    # Orientation of the dominant gradient: 0.5 atan2(2b, a - d); the tangent is across it.
+    theta = 0.5 * torch.atan2(2.0 * b, a - d) + 0.5 * math.pi
+    flat = (a + d) <= 1e-12
+    t = torch.stack([torch.cos(theta), torch.sin(theta)], -1)
+    return torch.where(flat[:, None], torch.tensor([1.0, 0.0], dtype=xy.dtype, device=xy.device), t)
+
+
 def _check_frames(frames: object) -> torch.Tensor:
     frames = require_float("frames", require_tensor("frames", frames))
     require_shape("frames", frames, (None, 3, None, None), "(T, 3, H, W)")
@@ -106,8 +173,9 @@ def stroke_probability(
     saliency: SaliencyLike = None,
     masks: torch.Tensor | None = None,
     use_xdog: bool = True,
+    contours: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Per-frame sampling scores ``saliency * (1 - XDoG) * mask``.
+    """Per-frame sampling scores ``saliency * (1 - XDoG) * mask`` (or ``saliency * contours``).
 
     Args:
         frames: (T, 3, H, W) RGB in [0, 1].
@@ -116,6 +184,8 @@ def stroke_probability(
             ``f(image (3, H, W), mask (H, W) or None) -> (H, W)``.
         masks: (T, H, W) foreground masks in [0, 1], or None.
         use_xdog: multiply by ``1 - XDoG`` (the reference does).
+        contours: (T, 1, H, W) contour maps to multiply by instead of ``1 - XDoG`` (then
+            ``use_xdog`` is ignored): strokes start only on contours.
     Returns:
         (T, H, W) scores >= 0, frames' dtype and device.
     """
@@ -146,7 +216,11 @@ def stroke_probability(
             f"{describe(saliency)}"
         )
     prob = sal.clamp(min=0)
-    if use_xdog:
+    if contours is not None:
+        require_shape("contours", contours, (t, 1, h, w), f"(T, 1, H, W) = ({t}, 1, {h}, {w})")
+        # A floor on the saliency: every contour can be drawn, the salient ones more often.
+        prob = (0.25 + 0.75 * prob) * contours[:, 0].to(prob.dtype)
+    elif use_xdog:
         prob = prob * (1.0 - xdog(frames))
     if masks is not None:
         prob = prob * masks
@@ -175,6 +249,8 @@ def cross_frame_init(
     temperature: float = 0.3,
     step: float = 0.025,
     use_xdog: bool = True,
+    kind: str = "paper",
+    length: float = 0.08,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The paper's cross-frame initialisation (module docstring), before the warm-up.
 
@@ -184,7 +260,10 @@ def cross_frame_init(
         saliency, masks, use_xdog: see :func:`stroke_probability`.
         generator: a ``torch.Generator`` on ``frames``' device.
         temperature: sampling softmax temperature.
-        step: random-walk step of :func:`random_walk_strokes`.
+        step: random-walk step of :func:`random_walk_strokes` (``kind="paper"``).
+        kind: ``"paper"`` (saliency x (1 - XDoG), random walks) or ``"contours"`` (saliency x
+            contours, straight strokes along them): :data:`INIT_KINDS`.
+        length: stroke length of ``kind="contours"``, a fraction of the canvas's long side.
     Returns:
         ``(source_points, source_frames, points)``: (N, 4, 2) strokes in their source frames,
         (N,) int64 source frame indices, and (T, N, 4, 2) the same strokes copied to every frame
@@ -193,12 +272,14 @@ def cross_frame_init(
     require_positive_int("n", n)
     frames = _check_frames(frames)
     t, _, h, w = frames.shape
-    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog)
+    contours = _contours(frames, masks, kind)
+    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
+                              contours=contours)  # fmt: skip
     cand = _sample_all(prob, n, temperature, generator)  # (T, n, 2)
     pick = torch.randperm(t * n, generator=generator, device=frames.device)[:n]
     source_frames = torch.div(pick, n, rounding_mode="floor")
     starts = cand.reshape(t * n, 2)[pick]
-    source_points = random_walk_strokes(starts, height=h, width=w, step=step, generator=generator)
+    source_points = _shape(starts, source_frames, contours, h, w, step, length, generator)
     points = source_points[None].expand(t, n, 4, 2).clone()
     return source_points, source_frames, points
 
@@ -213,6 +294,8 @@ def framewise_init(
     temperature: float = 0.3,
     step: float = 0.025,
     use_xdog: bool = True,
+    kind: str = "paper",
+    length: float = 0.08,
 ) -> torch.Tensor:
     """Independent initialisation of every frame (the frame-wise baseline).
 
@@ -222,9 +305,31 @@ def framewise_init(
     require_positive_int("n", n)
     frames = _check_frames(frames)
     t, _, h, w = frames.shape
-    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog)
+    contours = _contours(frames, masks, kind)
+    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
+                              contours=contours)  # fmt: skip
     cand = _sample_all(prob, n, temperature, generator)
-    strokes = random_walk_strokes(
-        cand.reshape(t * n, 2), height=h, width=w, step=step, generator=generator
-    )
+    which = torch.arange(t, device=frames.device).repeat_interleave(n)
+    strokes = _shape(cand.reshape(t * n, 2), which, contours, h, w, step, length, generator)
     return strokes.view(t, n, 4, 2)
+
+
+def _contours(frames: torch.Tensor, masks: torch.Tensor | None, kind: str) -> torch.Tensor | None:
+    if kind not in INIT_KINDS:
+        raise ValueError(f"kind must be one of {INIT_KINDS}, got {kind!r}")
+    if kind == "paper":
+        return None
+    from vecsketch.losses.structure import contour_map
+
+    m = _check_masks(masks, frames)
+    return contour_map(frames, None if m is None else (m > 0.5)[:, None])
+
+
+def _shape(starts, frames, contours, h, w, step, length, generator) -> torch.Tensor:
+    """Strokes around their start points: random walks (paper) or along the contours."""
+    if contours is None:
+        return random_walk_strokes(starts, height=h, width=w, step=step, generator=generator)
+    if not (isinstance(length, (int, float)) and math.isfinite(length) and length > 0):
+        raise ValueError(f"length must be a positive fraction of the canvas, got {length!r}")
+    tangents = contour_tangents(contours, frames, starts)
+    return tangent_strokes(starts, tangents, length * max(h, w))

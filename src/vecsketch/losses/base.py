@@ -19,6 +19,7 @@ Fields (all optional):
 - ``frames``: (B,) int64, the frame index (into ``points``' T) of each rendered/target image;
   ``None`` means ``0 .. B-1``. Losses that cache per-frame data key the cache by it.
 - ``widths``: (T, N) float, stroke widths in pixels.
+- ``masks``: (B, 1, H, W) bool, the object in each target image, or None.
 - ``step``: int, the optimisation step (for schedules).
 - ``seeds``: (B,) int64, one random seed per rendered image, drawn by the sketcher's generator.
   A loss that draws random numbers per image (augmentations) seeds them from its image's seed,
@@ -69,6 +70,7 @@ class LossContext:
     targets: torch.Tensor | None = None
     frames: torch.Tensor | None = None
     widths: torch.Tensor | None = None
+    masks: torch.Tensor | None = None
     step: int | None = None
     seeds: torch.Tensor | None = None
     generator: torch.Generator | None = None

@@ -68,6 +68,7 @@ def backward_step(
     seeds: torch.Tensor | None = None,
     frames_per_chunk: int | None = None,
     process_group: object = None,
+    masks: torch.Tensor | None = None,
 ) -> StepResult:
     """Accumulate one step's gradients on ``context.points``, chunk by chunk.
 
@@ -84,6 +85,7 @@ def backward_step(
         targets: (T, 3, H, W) target frames (indexed by ``frames``).
         frames: (K,) int64 frame indices of the step.
         seeds: (K,) int64 per-image seeds (see LossContext), or None.
+        masks: (T, 1, H, W) bool object masks (indexed by ``frames``), or None.
         frames_per_chunk: frames per chunk (None: all K at once).
         process_group: a ``torch.distributed`` process group (or ``"default"`` for the default
             group) to share the chunks and all-reduce the gradient over; None: this process
@@ -110,6 +112,7 @@ def backward_step(
             rendered = render(idx)
             t1 = time.perf_counter()
             ctx = context.replace(rendered=rendered, targets=targets[idx], frames=idx,
+                                  masks=None if masks is None else masks[idx],
                                   seeds=None if seeds is None else seeds[part])  # fmt: skip
             value = frame_loss(ctx)
             t2 = time.perf_counter()

@@ -28,7 +28,7 @@ from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
 from vecsketch.imaging import ink as ink_map  # the metrics' ink too: one definition of ink
 from vecsketch.losses.base import LossContext, SketchLoss
 
-__all__ = ["EdgeStructureLoss", "edge_map", "ink_map"]
+__all__ = ["EdgeStructureLoss", "edge_map", "contour_map", "silhouette", "ink_map"]
 
 
 def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99) -> torch.Tensor:
@@ -45,11 +45,93 @@ def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99
     return (g / q.view(-1, 1, 1, 1)).clamp(max=1.0)
 
 
+def silhouette(masks: torch.Tensor) -> torch.Tensor:
+    """The outline of bool masks (B, 1, H, W): mask pixels with a 4-neighbour outside the mask
+    (the frame's border does not count as outside). Returns (B, 1, H, W) bool."""
+    require_tensor("masks", masks)
+    if masks.dim() != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must have shape (B, 1, H, W), got {tuple(masks.shape)}")
+    m = masks.bool()
+    p = F.pad(m.to(torch.uint8), (1, 1, 1, 1), mode="replicate").bool()
+    inner = p[..., 1:-1, :-2] & p[..., 1:-1, 2:] & p[..., :-2, 1:-1] & p[..., 2:, 1:-1]
+    return m & ~inner
+
+
+def contour_map(
+    images: torch.Tensor,
+    masks: torch.Tensor | None = None,
+    *,
+    sigma: float = 1.0,
+    quantile: float = 0.8,
+    low_ratio: float = 0.4,
+) -> torch.Tensor:
+    """Thin contours of images, as a person would draw them: 1 on a contour, 0 elsewhere.
+
+    Canny edges (OpenCV) of the blurred luma with thresholds chosen per image, so that faint
+    objects (a white dog on white paper) get their contours as well as contrasty ones: the high
+    threshold is the ``quantile`` of the Sobel gradient magnitude over the pixels that have any
+    gradient (inside the masks, when given), the low one ``low_ratio`` times it. With masks the
+    silhouette (:func:`silhouette`) is added, and edges are kept only on the masks grown by two
+    pixels.
+
+    Args:
+        images: (B, 3, H, W) or (B, 1, H, W) in [0, 1].
+        masks: (B, 1, H, W) bool object masks, or None.
+        sigma: Gaussian blur before the edge detector, pixels.
+        quantile: in (0, 1): the share of gradient pixels below the high threshold.
+        low_ratio: in (0, 1]: low threshold / high threshold (hysteresis).
+    Returns:
+        (B, 1, H, W) in {0, 1}, the images' dtype and device (no gradient).
+    """
+    import cv2
+    import numpy as np
+
+    x = require_float("images", require_tensor("images", images))
+    require_shape("images", x, (None, None, None, None), "(B, C, H, W)")
+    if not (0.0 < quantile < 1.0):
+        raise ValueError(f"quantile must be in (0, 1), got {quantile!r}")
+    if not (0.0 < low_ratio <= 1.0):
+        raise ValueError(f"low_ratio must be in (0, 1], got {low_ratio!r}")
+    b, _, h, w = x.shape
+    if masks is not None:
+        require_tensor("masks", masks)
+        if tuple(masks.shape) != (b, 1, h, w):
+            raise ValueError(f"masks must have shape {(b, 1, h, w)}, got {tuple(masks.shape)}")
+        masks = masks.bool()
+    with torch.no_grad():
+        grey = gaussian_blur(luma(x.detach().to(torch.float64)), sigma) if sigma > 0 else luma(x)
+        u8 = (grey[:, 0].clamp(0, 1) * 255.0 + 0.5).floor().to(torch.uint8).cpu().numpy()
+        region = None
+        if masks is not None:
+            grown = F.max_pool2d(masks.to(torch.float32), 5, stride=1, padding=2) > 0
+            region = grown[:, 0].cpu().numpy()
+        out = np.zeros((b, h, w), dtype=bool)
+        for i in range(b):
+            g = u8[i]
+            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+            mag = np.hypot(gx, gy)
+            sel = mag > 4.0  # more than about one grey level per pixel: any gradient at all
+            if region is not None:
+                sel &= region[i]
+            if not sel.any():
+                continue
+            high = max(float(np.quantile(mag[sel], quantile)), 8.0)
+            edges = cv2.Canny(g, low_ratio * high, high, L2gradient=True) > 0
+            out[i] = edges if region is None else edges & region[i]
+        result = torch.from_numpy(out)[:, None].to(x.device)
+        if masks is not None:
+            result |= silhouette(masks)
+    return result.to(x.dtype)
+
+
 class EdgeStructureLoss(SketchLoss):
     """Multi-scale L2 between a sketch's ink and the target's edge map (no CLIP needed).
 
-    Call with ``rendered`` (B, 3, H, W) and ``targets`` (B, 3, H, W) in [0, 1]. Zero for a
-    sketch whose ink equals the target's edge map; differentiable w.r.t. ``rendered``.
+    Call with ``rendered`` (B, 3, H, W) and ``targets`` (B, 3, H, W) in [0, 1], and optionally
+    ``masks`` (B, 1, H, W) bool (the object in each target: its silhouette joins the
+    contours). Zero for a sketch whose ink equals the target's edge map; differentiable w.r.t.
+    ``rendered``.
 
     Args:
         levels: pyramid levels (each halves the resolution; stops early at 4 pixels).
@@ -57,6 +139,9 @@ class EdgeStructureLoss(SketchLoss):
         sigma0: blur of level 0, in pixels.
         edge_sigma: pre-blur of the target before its gradient, in pixels.
         eps: added to each level's normaliser (keeps edge-free targets finite).
+        target: ``"contours"`` (default: :func:`contour_map`, thin lines where a person would
+            draw, the silhouette included) or ``"gradient"`` (:func:`edge_map`: every
+            gradient, fur and texture included, as strokes of grey).
     """
 
     requires = ("rendered", "targets")
@@ -70,6 +155,7 @@ class EdgeStructureLoss(SketchLoss):
         sigma0: float = 1.0,
         edge_sigma: float = 1.0,
         eps: float = 1e-4,
+        target: str = "contours",
     ) -> None:
         super().__init__()
         self.levels = require_positive_int("levels", levels)
@@ -86,6 +172,15 @@ class EdgeStructureLoss(SketchLoss):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         self.sigma0, self.edge_sigma, self.eps = float(sigma0), float(edge_sigma), float(eps)
+        if target not in ("contours", "gradient"):
+            raise ValueError(f"target must be 'contours' or 'gradient', got {target!r}")
+        self.target = target
+
+    def target_map(self, targets: torch.Tensor, masks: torch.Tensor | None = None) -> torch.Tensor:
+        """What the sketch's ink should look like: (B, 1, H, W) in [0, 1], no gradient."""
+        if self.target == "contours":
+            return contour_map(targets, masks, sigma=self.edge_sigma)
+        return edge_map(targets, sigma=self.edge_sigma)
 
     def pyramid(self, maps: torch.Tensor) -> list[torch.Tensor]:
         """(B, 1, H, W) -> list of blurred levels, level l at resolution H / 2^l."""
@@ -103,8 +198,14 @@ class EdgeStructureLoss(SketchLoss):
                 f"targets must have the shape of rendered {tuple(rendered.shape)}, "
                 f"got {tuple(targets.shape)}"
             )
+        masks = ctx.masks
+        if masks is not None and tuple(masks.shape) != (rendered.shape[0], 1, *rendered.shape[2:]):
+            raise ValueError(
+                f"masks must have shape {(rendered.shape[0], 1, *rendered.shape[2:])}, got "
+                f"{tuple(masks.shape)}"
+            )
         with torch.no_grad():
-            tgt = self.pyramid(edge_map(targets.to(rendered.dtype), sigma=self.edge_sigma))
+            tgt = self.pyramid(self.target_map(targets.to(rendered.dtype), masks))
         ink = self.pyramid(ink_map(rendered))
         total = rendered.new_zeros(())
         # The pyramid can stop early on small images: zip drops the unused weights.
