@@ -76,6 +76,12 @@ class SketchConfig:
         temperature: softmax temperature of the point sampling (CLIPasso: 0.3).
         track_init: propagate the sampled strokes to every frame along the optical flow before
             the warm-up (:func:`~vecsketch.init.track_strokes`); False: the paper's copies.
+        reanchor_every: every this many main steps (until ``reanchor_until`` of them), strokes
+            that draw no contour in most frames move to contours no stroke draws, tracked to
+            every frame (:func:`~vecsketch.init.reanchor_strokes`); 0: never. Not in the
+            frame-wise baseline.
+        reanchor_until: fraction of the main steps after which strokes are left in place.
+        reanchor_fraction: at most this share of the strokes moves each time.
         frame_wise: the per-frame baseline (no atlas, independent init, no temporal terms).
         mask_targets: with masks, compare against frames whitened outside the mask (the paper's
             preprocessing: only the object is sketched).
@@ -130,6 +136,9 @@ class SketchConfig:
     init_step: float = 0.025
     temperature: float = 0.3
     track_init: bool = True
+    reanchor_every: int = 50
+    reanchor_until: float = 0.7
+    reanchor_fraction: float = 0.2
     flow_method: str = "dis"
     frame_wise: bool = False
     mask_targets: bool = True
@@ -148,7 +157,7 @@ class SketchConfig:
     def __post_init__(self) -> None:
         for name in ("num_strokes", "checkpoint_every"):
             require_positive_int(name, getattr(self, name))
-        for name in ("steps", "refine_steps", "warmup_steps"):
+        for name in ("steps", "refine_steps", "warmup_steps", "reanchor_every"):
             require_positive_int(name, getattr(self, name), minimum=0)
         for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
             if getattr(self, name) is not None:
@@ -167,6 +176,11 @@ class SketchConfig:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.atlas_preset not in ("default", "nla"):
             raise ValueError(f"atlas_preset must be 'default' or 'nla', got {self.atlas_preset!r}")
+        for name in ("reanchor_until", "reanchor_fraction"):
+            v = getattr(self, name)
+            _require_number(name, v, positive=False)
+            if v > 1:
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
         if self.lr_final > 1:
             raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
         if self.init not in ("contours", "paper"):
@@ -249,7 +263,13 @@ class VideoSketcher:
             consistency term ``ConsistencyLoss(atlas.map_foreground)``.
         extra_losses: more terms, ``{name: (loss, weight)}``; every term gets the same
             :class:`~vecsketch.losses.LossContext` (``points``, ``rendered``, ``targets``,
-            ``frames``, ``widths``, ``step``, ``seeds``, ``generator``).
+            ``frames``, ``masks``, ``widths``, ``step``, ``seeds``, ``generator``).
+        process_group: ``"auto"`` (default): when ``torch.distributed`` is initialised with
+            several processes, sketch data-parallel over frames in its default group (every
+            process holds all control points, renders and scores its share of each step's
+            frames; the point gradients are summed, every process takes the same Adam step; the
+            atlas trains the same way; only rank 0 writes checkpoints); None: this process
+            alone; or a ``torch.distributed`` process group.
 
     Example:
         >>> from vecsketch import VideoSketcher, SketchConfig
@@ -268,6 +288,7 @@ class VideoSketcher:
         semantic: torch.nn.Module | None = None,
         consistency: torch.nn.Module | None = None,
         extra_losses: Mapping[str, tuple[torch.nn.Module, float]] | None = None,
+        process_group: object = "auto",
     ) -> None:
         from vecsketch.losses import SketchLoss
 
@@ -298,6 +319,8 @@ class VideoSketcher:
                 UserWarning,
                 stacklevel=2,
             )
+        self.process_group = process_group
+        self.rank, self.world_size = 0, 1
         self.atlas = None
         self.motion = None
         self.timings: dict[str, float] = {}
@@ -368,13 +391,13 @@ class VideoSketcher:
             cfg,
             steps=self.config.atlas_steps,
             max_seconds=self.config.atlas_seconds,
-            progress=self.config.progress,
+            progress=self.config.progress and self.rank == 0,
             checkpoint_dir=(checkpoint_dir / "atlas_training") if checkpoint_dir else None,
             resume=resume,
             dtype=dtype,
             device=device,
         )
-        if path is not None:
+        if path is not None and self.rank == 0:
             atlas.save(path)
         return atlas
 
@@ -429,7 +452,7 @@ class VideoSketcher:
                 points, _ = track_strokes(src, src_frames, motion)
             if c.warmup_steps > 0:
                 points = warmup(points, atlas.map_foreground, src, src_frames, steps=c.warmup_steps,
-                                progress=c.progress)  # fmt: skip
+                                progress=c.progress and self.rank == 0)  # fmt: skip
             source = (src, src_frames)
         if c.width_rule and not c.frame_wise and points.shape[0] > 1:
             widths = stroke_widths(
@@ -503,11 +526,15 @@ class VideoSketcher:
         raise ``KeyboardInterrupt``.
         """
         from vecsketch.losses import CombinedLoss, LossContext
+        from vecsketch.losses.chunked import rank_world, resolve_process_group
         from vecsketch.video import Clip
 
         if not isinstance(clip, Clip):
             raise TypeError(f"clip must be a vecsketch.video.Clip, got {describe(clip)}")
         c = self.config
+        group = resolve_process_group(self.process_group)
+        self.rank, self.world_size = rank_world(group)
+        lead = self.rank == 0  # the process that writes files and shows progress
         device, dtype = self._device_dtype()
         ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         if resume and ckdir is None:
@@ -551,8 +578,11 @@ class VideoSketcher:
             points, widths, source = self._initialise(
                 frames, masks, atlas, motion if c.track_init else None, g_init
             )
+            if self.world_size > 1:  # every process starts from rank 0's strokes
+                points, widths = _broadcast(group, points), _broadcast(group, widths)
             self.timings["init_seconds"] = time.perf_counter() - t0
             state = dict(config=c.to_dict(), shape=[T, H, W], done={"main": 0, "refine": 0},
+                         world_size=self.world_size,
                          points=points.cpu(), widths=widths.cpu(), optimizer=None,
                          rng=g.get_state(), history=[])  # fmt: skip
             if source is not None:
@@ -564,6 +594,8 @@ class VideoSketcher:
         terms = self._losses(clip, atlas, motion, self._region_masks(clip, atlas))
         state["losses"] = {name: dict(loss=type(loss).__qualname__, weight=w)
                            for name, (loss, w) in terms.items()}  # fmt: skip
+        if not lead:
+            ckpt_path = None  # rank 0 alone writes checkpoints (all ranks read them on resume)
         if ckpt_path is not None and not ckpt_path.is_file():
             save_checkpoint(ckpt_path, state)
 
@@ -575,6 +607,9 @@ class VideoSketcher:
         if state.get("optimizer") is not None:
             opt.load_state_dict(state["optimizer"])
 
+        reanchor = None
+        if motion is not None and c.reanchor_every > 0 and c.reanchor_fraction > 0:
+            reanchor = _Reanchor(c, targets, masks, motion, widths, colors, group)
         frame_terms = {k: v for k, v in terms.items() if _needs_images(v[0])}
         point_terms = {k: v for k, v in terms.items() if not _needs_images(v[0])}
         run = _Step(
@@ -587,15 +622,18 @@ class VideoSketcher:
             frames_per_step=c.frames_per_step,
             frames_per_chunk=c.frames_per_chunk,
             masks=masks,
+            process_group=group,
+            reanchor=reanchor,
         )
         # Each phase continues from its own count of finished steps, so a resumed run may also
         # raise either budget.
         phases = [("main", c.steps, True), ("refine", c.refine_steps if point_terms else 0, False)]
         try:
             with InterruptFlag() as flag:
+                stop = _StopRequest(flag, group)
                 for phase, total, with_frames in phases:
                     self._run_phase(phase, state["done"][phase], total, with_frames, run, points,
-                                    opt, g, state, ckpt_path, callback, flag)  # fmt: skip
+                                    opt, g, state, ckpt_path, callback, stop, lead)  # fmt: skip
         except KeyboardInterrupt:
             # state holds the last finished step (see _snapshot): save exactly that
             if ckpt_path is not None:
@@ -606,6 +644,7 @@ class VideoSketcher:
         self.timings["total_seconds"] = time.perf_counter() - t_start
         meta = dict(config=c.to_dict(), history=self.history, timings=dict(self.timings),
                     source=clip.source, losses=state["losses"],
+                    reanchored=[] if reanchor is None else reanchor.log,
                     semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
         return SketchVideo(
             points.detach().cpu(), widths.cpu(), colors.cpu(), H, W, float(clip.fps), meta
@@ -653,12 +692,12 @@ class VideoSketcher:
                      history=list(self.history))  # fmt: skip
 
     def _run_phase(self, phase, first, total, with_frames, run, points, opt, g, state, ckpt_path,
-                   callback, flag):  # fmt: skip
+                   callback, stop, lead):  # fmt: skip
         c = self.config
         if first >= total:
             return
         bar = None
-        if c.progress:
+        if c.progress and lead:
             from tqdm.auto import tqdm
 
             bar = tqdm(
@@ -668,6 +707,10 @@ class VideoSketcher:
         clamp_lo = torch.tensor([-0.1 * W, -0.1 * H], dtype=points.dtype, device=points.device)
         clamp_hi = torch.tensor([1.1 * W, 1.1 * H], dtype=points.dtype, device=points.device)
         for step in range(first, total):
+            if with_frames and run.reanchor is not None:
+                moved = run.reanchor(points, opt, step, total, g)
+                if moved and bar is not None:
+                    bar.write(f"step {step}: re-anchored {moved} strokes")
             for group in opt.param_groups:
                 group["lr"] = c.lr * (self._lr_factor(step, total) if with_frames else c.lr_final)
             opt.zero_grad(set_to_none=True)
@@ -691,10 +734,88 @@ class VideoSketcher:
                 save_checkpoint(ckpt_path, state)
             if callback is not None:
                 callback(StepInfo(phase, step, logs, points))
-            if flag.hit:
+            if stop():
                 raise KeyboardInterrupt
         if bar is not None:
             bar.close()
+
+
+class _Reanchor:
+    """The re-anchoring of the main phase (:func:`~vecsketch.init.reanchor_strokes`): contour
+    maps and their distance fields are computed once; the sketch's ink is rendered when due."""
+
+    def __init__(self, config, targets, masks, motion, widths, colors, group) -> None:
+        from vecsketch.losses.region import distance_to_region
+        from vecsketch.losses.structure import contour_map
+
+        self.config, self.group = config, group
+        self.motion, self.widths, self.colors = motion, widths, colors
+        self.contours = contour_map(targets, masks)
+        self.distance = distance_to_region(self.contours > 0.5).to(targets.device)
+        self.size = targets.shape[-2:]
+        self.log: list[dict[str, Any]] = []
+
+    def due(self, step: int, total: int) -> bool:
+        c = self.config
+        return step > 0 and step % c.reanchor_every == 0 and step <= c.reanchor_until * total
+
+    def __call__(self, points, opt, step: int, total: int, g: torch.Generator) -> int:
+        from vecsketch.imaging import ink
+        from vecsketch.init import reanchor_strokes
+
+        if not self.due(step, total):
+            return 0
+        c = self.config
+        h, w = self.size
+        with torch.no_grad():
+            drawn = render_strokes(points.detach(), self.widths,
+                                   self.colors.expand(points.shape[0], -1, -1), height=h, width=w)
+            res = reanchor_strokes(points.detach(), contours=self.contours, distance=self.distance,
+                                   ink=ink(drawn), motion=self.motion,
+                                   length=c.stroke_length * max(h, w),
+                                   max_fraction=c.reanchor_fraction, generator=g)  # fmt: skip
+            new = res.points
+            if self.group is not None:  # every process continues from rank 0's choice
+                new = _broadcast(self.group, new)
+            points.copy_(new)
+            idx = res.replaced.to(points.device)
+            if idx.numel():
+                # the moved strokes start afresh: no momentum from where they were
+                for key in ("exp_avg", "exp_avg_sq"):
+                    buf = opt.state.get(points, {}).get(key)
+                    if buf is not None:
+                        buf[:, idx] = 0
+        self.log.append(dict(step=step, moved=res.replaced.tolist()))
+        return int(res.replaced.numel())
+
+
+class _StopRequest:
+    """True after a step when Ctrl-C or SIGTERM reached this process or, when distributed, any
+    process: all stop after the same step (nobody is left waiting in a collective)."""
+
+    def __init__(self, flag: InterruptFlag, group: object) -> None:
+        self.flag, self.group = flag, group
+
+    def __call__(self) -> bool:
+        if self.group is None:
+            return self.flag.hit
+        import torch.distributed as dist
+
+        hit = torch.tensor([1.0 if self.flag.hit else 0.0])
+        dist.all_reduce(hit, op=dist.ReduceOp.MAX, group=_torch_group(self.group))
+        return bool(hit.item() > 0)
+
+
+def _torch_group(group: object):
+    return None if isinstance(group, str) else group
+
+
+def _broadcast(group: object, x: torch.Tensor) -> torch.Tensor:
+    import torch.distributed as dist
+
+    x = x.contiguous().clone()
+    dist.broadcast(x, src=0, group=_torch_group(group))
+    return x
 
 
 def _needs_images(loss: torch.nn.Module) -> bool:
@@ -734,6 +855,7 @@ class _Step:
     frames_per_chunk: int | None
     masks: torch.Tensor | None = None
     process_group: Any = None
+    reanchor: Any = None
 
     def select(self, num_frames: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """The step's frames (sorted) and one seed per frame, both drawn from ``g`` (CPU)."""

@@ -8,6 +8,7 @@ Typical use (``frames`` (T, 3, H, W) in [0, 1], ``atlas`` a trained, frozen Laye
     widths = stroke_widths(points, 1.5)          # (T, N)
 """
 
+from vecsketch.init.reanchor import reanchor_strokes, stroke_usefulness, uncovered_contours
 from vecsketch.init.saliency import clip_saliency, fallback_saliency
 from vecsketch.init.sampling import sample_points, sampling_probabilities
 from vecsketch.init.strokes import (
@@ -33,6 +34,9 @@ __all__ = [
     "cross_frame_init",
     "framewise_init",
     "track_strokes",
+    "reanchor_strokes",
+    "stroke_usefulness",
+    "uncovered_contours",
     "warmup",
     "width_scale",
     "stroke_widths",

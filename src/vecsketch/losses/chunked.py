@@ -86,7 +86,8 @@ def backward_step(
         frames: (K,) int64 frame indices of the step.
         seeds: (K,) int64 per-image seeds (see LossContext), or None.
         masks: (T, 1, H, W) bool object masks (indexed by ``frames``), or None.
-        frames_per_chunk: frames per chunk (None: all K at once).
+        frames_per_chunk: frames per chunk (None: all K at once; over several processes, one
+            chunk per process).
         process_group: a ``torch.distributed`` process group (or ``"default"`` for the default
             group) to share the chunks and all-reduce the gradient over; None: this process
             does everything.
@@ -103,7 +104,10 @@ def backward_step(
     if frame_loss is not None and k_total:
         if seeds is not None and seeds.shape != frames.shape:
             raise ValueError(f"seeds must have the shape of frames {tuple(frames.shape)}, got {describe(seeds)}")
-        for i, part in enumerate(frame_chunks(k_total, frames_per_chunk)):
+        size = frames_per_chunk
+        if size is None and world > 1:  # one chunk per process
+            size = -(-k_total // world)
+        for i, part in enumerate(frame_chunks(k_total, size)):
             if i % world != rank:
                 continue
             idx = frames[part].to(points.device)
@@ -145,7 +149,21 @@ def backward_step(
 def _group(process_group: object):
     import torch.distributed as dist
 
-    return None if process_group == "default" else process_group, dist
+    return None if isinstance(process_group, str) else process_group, dist
+
+
+def resolve_process_group(process_group: object) -> object:
+    """``"auto"``: the default group when ``torch.distributed`` is initialised with more than
+    one process, else None (one process); None or a group: returned as is."""
+    if isinstance(process_group, str):
+        if process_group != "auto":
+            raise ValueError(f"process_group must be 'auto', None or a process group, got {process_group!r}")
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            return "default"
+        return None
+    return process_group
 
 
 def _rank_world(process_group: object) -> tuple[int, int]:
@@ -153,8 +171,11 @@ def _rank_world(process_group: object) -> tuple[int, int]:
         return 0, 1
     group, dist = _group(process_group)
     if not dist.is_available() or not dist.is_initialized():
-        raise RuntimeError("process_group was given but torch.distributed is not initialised")
+        raise ValueError("process_group was given but torch.distributed is not initialised")
     return dist.get_rank(group), dist.get_world_size(group)
+
+
+rank_world = _rank_world
 
 
 def all_reduce_gradients(params: list[torch.Tensor], process_group: object = "default") -> None:

@@ -1,0 +1,160 @@
+"""Re-anchoring: move strokes that no longer draw anything useful to contours nobody draws.
+
+Strokes are tied to the object's surface from frame to frame, but what a sketch shows is its
+contours, and those slide over the surface as the object turns: after a half turn, strokes that
+traced the near side's outline sit inside the body, while the far side's outline, now in view,
+has no stroke. The optimisation cannot fix that locally (every move of such a stroke fights the
+temporal terms in all frames at once). Re-anchoring fixes it globally, between steps: a stroke
+whose samples lie far from every contour in most frames is replaced by a new stroke on an
+uncovered contour, tracked to every frame along the motion (:func:`~vecsketch.init.track_strokes`)
+- the same stroke index in every frame, so the replacement itself never flickers.
+
+With ``T`` frames, contour maps ``C_t``, their distance fields ``D_t`` and the sketch's ink:
+
+- the *usefulness* of stroke n is ``u_n = median_t mean_j D_t(c_n^t(s_j))`` (pixels from the
+  nearest contour, J samples along the stroke);
+- strokes with ``u_n > threshold`` are candidates, the worst ``max_fraction`` of N at most;
+- each is re-seeded at a contour pixel of the frame with the most uncovered contour (contour
+  pixels farther than ``radius`` from ink), chosen by the caller's generator, as a straight
+  stroke along the contour's tangent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from vecsketch._checks import describe, require_float, require_shape, require_tensor
+from vecsketch.bezier import evaluate
+from vecsketch.flow import sample_bilinear
+
+__all__ = ["ReanchorResult", "stroke_usefulness", "uncovered_contours", "reanchor_strokes"]
+
+
+def stroke_usefulness(points: torch.Tensor, distance: torch.Tensor, *, samples: int = 8) -> torch.Tensor:
+    """Median over frames of each stroke's mean distance (pixels) to the nearest contour.
+
+    Args:
+        points: (T, N, 4, 2) control points, pixels.
+        distance: (T, 1, H, W) distance to the contours (e.g.
+            :func:`~vecsketch.losses.distance_to_region` of the contour maps).
+        samples: samples per stroke, ends included.
+    Returns:
+        (N,) pixels (lower is more useful), in points' dtype.
+    """
+    points = require_float("points", require_tensor("points", points))
+    require_shape("points", points, (None, None, 4, 2), "(T, N, 4, 2)")
+    t_count, n = points.shape[:2]
+    if distance.shape[0] != t_count:
+        raise ValueError(f"distance has {distance.shape[0]} frames, points {t_count}")
+    s = torch.linspace(0, 1, samples, dtype=points.dtype, device=points.device)
+    xy = evaluate(points.detach(), s).reshape(t_count, -1, 2)
+    d = sample_bilinear(distance.to(points.dtype), xy)[..., 0].reshape(t_count, n, samples)
+    return d.mean(-1).median(dim=0).values
+
+
+def uncovered_contours(contours: torch.Tensor, ink: torch.Tensor, *, radius: float = 3.0) -> torch.Tensor:
+    """Contour pixels farther than ``radius`` pixels from any ink pixel (ink > 0.5).
+
+    Args:
+        contours: (T, 1, H, W) in {0, 1}.
+        ink: (T, 1, H, W) in [0, 1] (1 - luma of the rendered sketch).
+    Returns:
+        (T, 1, H, W) bool.
+    """
+    from vecsketch.losses.region import distance_to_region
+
+    near = distance_to_region(ink > 0.5) <= radius
+    empty = ~(ink > 0.5).flatten(1).any(1)  # a frame without ink covers nothing
+    near[empty] = False
+    return (contours > 0.5) & ~near.to(contours.device)
+
+
+@dataclass
+class ReanchorResult:
+    """What :func:`reanchor_strokes` did: the new points and which strokes moved (and why)."""
+
+    points: torch.Tensor  # (T, N, 4, 2)
+    replaced: torch.Tensor  # (K,) int64 stroke indices
+    usefulness: torch.Tensor  # (N,) before re-anchoring, pixels
+    source_frames: torch.Tensor  # (K,) frame each new stroke was seeded in
+
+
+def reanchor_strokes(
+    points: torch.Tensor,
+    *,
+    contours: torch.Tensor,
+    distance: torch.Tensor,
+    ink: torch.Tensor,
+    motion: object,
+    length: float,
+    threshold: float = 3.0,
+    max_fraction: float = 0.25,
+    radius: float = 3.0,
+    generator: torch.Generator | None = None,
+) -> ReanchorResult:
+    """Replace the least useful strokes by strokes on uncovered contours (module docstring).
+
+    Args:
+        points: (T, N, 4, 2) control points, pixels.
+        contours: (T, 1, H, W) contour maps in {0, 1} (:func:`~vecsketch.losses.contour_map`).
+        distance: (T, 1, H, W) distance to those contours.
+        ink: (T, 1, H, W) ink of the current sketch.
+        motion: the :class:`~vecsketch.metrics.Motion` that carries a new stroke from its seed
+            frame to every other frame (:func:`~vecsketch.init.track_strokes`).
+        length: new strokes' length in pixels.
+        threshold: strokes farther than this from the contours (median over frames) move.
+        max_fraction: at most this share of the strokes move per call.
+        radius: ink within this distance covers a contour pixel.
+        generator: a CPU ``torch.Generator`` for the choice of frames and pixels.
+    Returns:
+        a :class:`ReanchorResult` (points is a new tensor; the input is not modified).
+    """
+    from vecsketch.init.strokes import contour_tangents, tangent_strokes
+    from vecsketch.init.tracking import track_strokes
+
+    points = require_float("points", require_tensor("points", points))
+    require_shape("points", points, (None, None, 4, 2), "(T, N, 4, 2)")
+    if not (0.0 <= max_fraction <= 1.0):
+        raise ValueError(f"max_fraction must be in [0, 1], got {max_fraction!r}")
+    if not (isinstance(length, (int, float)) and math.isfinite(length) and length > 0):
+        raise ValueError(f"length must be a positive number of pixels, got {describe(length)}")
+    t_count, n = points.shape[:2]
+    useful = stroke_usefulness(points, distance)
+    out = points.detach().clone()
+    limit = int(max_fraction * n)
+    order = torch.argsort(useful, descending=True)
+    bad = order[useful[order] > threshold][:limit]
+    if bad.numel() == 0:
+        empty = torch.zeros(0, dtype=torch.long)
+        return ReanchorResult(out, empty, useful, empty)
+    todo = uncovered_contours(contours, ink, radius=radius).cpu()
+    per_frame = todo.flatten(1).sum(1).to(torch.float64)
+    if float(per_frame.sum()) == 0:  # every contour is drawn: nowhere better to go
+        empty = torch.zeros(0, dtype=torch.long)
+        return ReanchorResult(out, empty, useful, empty)
+    h, w = contours.shape[-2:]
+    chosen_frames, starts = [], []
+    for _ in range(bad.numel()):
+        t = int(torch.multinomial(per_frame, 1, generator=generator))
+        pix = todo[t, 0].flatten().nonzero().flatten()
+        k = int(pix[torch.randint(0, pix.numel(), (1,), generator=generator)])
+        chosen_frames.append(t)
+        starts.append(((k % w) + 0.5, (k // w) + 0.5))
+        # what this stroke will draw no longer needs another: clear its neighbourhood
+        y0, x0 = k // w, k % w
+        r = max(int(length / 2), 1)
+        todo[t, 0, max(y0 - r, 0) : y0 + r + 1, max(x0 - r, 0) : x0 + r + 1] = False
+        per_frame[t] = float(todo[t].sum())
+        if float(per_frame.sum()) == 0:
+            break
+    bad = bad[: len(starts)]
+    frames = torch.tensor(chosen_frames, dtype=torch.long, device=points.device)
+    xy = torch.tensor(starts, dtype=points.dtype, device=points.device)
+    tangents = contour_tangents(contours.to(points.device), frames, xy)
+    new = tangent_strokes(xy, tangents, length)  # (K, 4, 2) in their source frames
+    tracked, _ = track_strokes(new, frames, motion)
+    out[:, bad.to(points.device)] = tracked.to(out.dtype)
+    return ReanchorResult(out, bad.cpu(), useful, frames.cpu())
