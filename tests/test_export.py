@@ -7,11 +7,17 @@ for compositing, Pillow/OpenCV decoders for the movie files, and Green's theorem
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
+import logging
 import math
 import re
+import shutil
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
+from html.parser import HTMLParser
 
 import numpy as np
 import pytest
@@ -19,6 +25,8 @@ import torch
 
 from vecsketch import export as E
 from vecsketch import load_svg, render_strokes, save_svg
+from vecsketch.export import previews
+from vecsketch.export.previews import mp4_codec
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.svg import svg_string
 
@@ -457,10 +465,15 @@ def test_export_all_writes_everything(tmp_path):
         len(list(out["png"].glob("*.png"))) == 3 and len(list(out["svg_frames"].glob("*.svg"))) == 3
     )
     assert json.loads(json.dumps(SketchVideo.load(out["npz"]).meta)) == v.meta
-    page = out["html"].read_text()
-    links = re.findall(r'(?:src)="([^"]+)"', page)
-    assert sorted(links) == ["input.webm", "overlay.webm", "sketch.svg"]
-    assert all((out["html"].parent / link).is_file() for link in links)
+    page = _parse_page(out["html"])
+    # The videos: H.264 first (with the video extra), the WebM as the alternative.
+    mp4 = ["input.mp4", "overlay.mp4"] if mp4_codec(out["mp4"]).startswith("avc1") else []
+    assert sorted(page.sources) == sorted(mp4 + ["input.webm", "overlay.webm"])
+    # The page links every output, each to a file or folder that exists.
+    top = {h.split("/")[0] for h in page.hrefs}
+    assert top == {p.relative_to(tmp_path / "out").parts[0] for p in out.values()} - {"index.html"}
+    for href in page.hrefs:
+        assert (out["html"].parent / href).exists(), href
     assert not list((tmp_path / "out").glob(".*tmp*"))
 
 
@@ -485,6 +498,193 @@ def test_html_page(tmp_path):
     assert 'src="media/in.gif"' in text and "<svg" in text and "A &amp; B" in text
     with pytest.raises(FileNotFoundError, match="overlay: file not found"):
         E.html_page(tmp_path, overlay="missing.webm")
+
+
+class _Page(HTMLParser):
+    """What a page holds: elements by id, <source>/<img>/<video> src, <a> href, scripts."""
+
+    def __init__(self, text: str):
+        super().__init__()
+        self.ids, self.sources, self.types, self.images, self.hrefs = {}, [], {}, [], []
+        self.tags, self.scripts, self.external, self.videos = [], [], [], []
+        self.feed(text)
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append(tag)
+        if "id" in a:
+            self.ids[a["id"]] = (tag, a)
+        if tag == "source":
+            self.sources.append(a["src"])
+            self.types[a["src"]] = a.get("type")
+        elif tag == "video":
+            self.videos.append(a)
+        elif tag == "img":
+            self.images.append(a["src"])
+        elif tag == "a":
+            self.hrefs.append(a["href"])
+        if tag in ("script", "link", "img", "video", "source", "iframe") and (
+            "://" in a.get("src", "") + a.get("href", "") or (tag == "script" and "src" in a)
+        ):
+            self.external.append((tag, a))
+
+    def handle_data(self, data):
+        if self.tags and self.tags[-1] == "script":
+            self.scripts.append(data)
+
+
+def _parse_page(path) -> _Page:
+    return _Page(path.read_text(encoding="utf-8"))
+
+
+def test_viewer_page_structure(tmp_path):
+    """The page export_all writes is the viewer: controls, timing and counts of the video, the
+    sketch inline with its animation, videos the page's clock drives, no external resource,
+    and a link to every output (folders included), each resolving to what exists."""
+    v = E.fill_closed(moving_video(T=4, N=3), "orange")
+    clip = torch.rand(4, 3, 48, 64)
+    out = E.export_all(v, tmp_path, clip=clip, progress=False)
+    (tmp_path / "atlas").mkdir()  # atlas outputs (the CLI writes them before export_all)
+    (tmp_path / "atlas" / "reconstruction.mp4").write_bytes(out["mp4"].read_bytes())
+    (tmp_path / "atlas.pt").write_bytes(b"weights")
+    html = E.html_page(tmp_path, original=["input.mp4", "input.webm"], video=v)
+    page = _parse_page(html)
+    tag, main = page.ids["vs-viewer"]
+    assert (main["data-frames"], main["data-fps"], main["data-strokes"]) == ("4", "10.0", "3")
+    for control in ("vs-prev", "vs-play", "vs-next"):
+        assert page.ids[control][0] == "button"
+    tag, slider = page.ids["vs-slider"]
+    assert (tag, slider["type"], slider["min"], slider["max"]) == ("input", "range", "0", "3")
+    text = html.read_text()
+    assert "frame 0 / 4" in text and "3 strokes" in text and "10 fps" in text
+    assert text.count("<svg") == 1 and text.count('attributeName="d"') == 3  # the sketch, inline
+    assert "window.vecsketchViewer" in "".join(page.scripts)
+    assert "pauseAnimations" in "".join(page.scripts)
+    assert page.external == [] and "http" not in "".join(page.scripts)
+    assert all("autoplay" not in a and "loop" not in a for a in page.videos)  # the clock drives
+    # Every output is linked; folders get a link each and (when small) links to their files.
+    linked = set(page.hrefs)
+    for entry in tmp_path.iterdir():
+        if entry.name != "index.html":
+            assert (entry.name + "/" if entry.is_dir() else entry.name) in linked, entry.name
+    assert {"svg/frame_00000.svg", "png/frame_00003.png", "atlas/reconstruction.mp4"} <= linked
+    for ref in page.hrefs + page.sources:
+        assert (tmp_path / ref).exists(), ref
+    # An MP4's type names its real codec (so a browser skips an mp4v file).
+    assert page.types["input.mp4"] == f'video/mp4; codecs="{mp4_codec(out["input_mp4"])}"'
+    assert page.types["input.webm"] == "video/webm"
+
+
+def test_viewer_timing_from_our_svg_and_plain_page_without_it(tmp_path):
+    v = moving_video(T=5, N=2, fps=12.5)
+    E.animated_svg(v, tmp_path / "sketch.svg")
+    page = _parse_page(E.html_page(tmp_path))  # timing read from the animated SVG
+    main = page.ids["vs-viewer"][1]
+    assert (main["data-frames"], float(main["data-fps"]), main["data-strokes"]) == ("5", 12.5, "2")
+    # Without timing (a movie as the sketch, no video=): no controls, the videos autoplay.
+    E.write_webm(v, tmp_path / "s.webm")
+    plain = _parse_page(E.html_page(tmp_path, sketch="s.webm", filename="plain.html"))
+    assert "vs-slider" not in plain.ids and not plain.scripts
+    assert "autoplay" in plain.videos[0] and "loop" in plain.videos[0]
+    # An <img> sketch keeps its own clock, and the caption says so.
+    text = E.html_page(tmp_path, inline_svg=False, filename="img.html").read_text()
+    assert '<img src="sketch.svg"' in text and "plays on its own clock" in text
+
+
+def test_html_page_checks_its_arguments(tmp_path):
+    v = moving_video(T=2, N=2)
+    E.animated_svg(v, tmp_path / "sketch.svg")
+    E.write_gif(v, tmp_path / "a.gif")
+    E.write_webm(v, tmp_path / "a.webm")
+    with pytest.raises(TypeError, match="original must be a file name or a non-empty list"):
+        E.html_page(tmp_path, original=[])
+    with pytest.raises(ValueError, match="original: several files must all be videos"):
+        E.html_page(tmp_path, original=["a.webm", "a.gif"])
+    with pytest.raises(FileNotFoundError, match=r"overlay\[1\]: file not found"):
+        E.html_page(tmp_path, overlay=["a.webm", "b.webm"])
+    with pytest.raises(TypeError, match="inline_svg must be True, False or None"):
+        E.html_page(tmp_path, inline_svg="yes")
+    with pytest.raises(TypeError, match="video must be a vecsketch.SketchVideo"):
+        E.html_page(tmp_path, video="sketch.npz")
+
+
+# ------------------------------------------------------------------------------ MP4 codecs
+
+
+def _ffmpeg_stream_line(path) -> str:
+    """The video stream line of ``ffmpeg -i`` (the bundled binary): an independent reader."""
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    proc = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    lines = [ln for ln in proc.stderr.splitlines() if "Video:" in ln]
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("size", [(48, 64), (47, 63)])
+def test_mp4_is_h264_with_the_video_extra(tmp_path, size):
+    pytest.importorskip("imageio_ffmpeg")
+    cv2 = pytest.importorskip("cv2")
+    H, W = size
+    v = moving_video(T=5, H=H, W=W, fps=12.0)
+    f = E.write_mp4(v, tmp_path / "s.mp4")
+    line = _ffmpeg_stream_line(f)
+    assert "Video: h264" in line and "yuv420p" in line and f"{W + W % 2}x{H + H % 2}" in line
+    assert "12 fps" in line
+    codec = mp4_codec(f)
+    assert codec.startswith("avc1.") and len(codec) == 11  # avc1.PPCCLL
+    assert codec[5:7] == "64"  # profile_idc 100: High, as ffmpeg says
+    assert "(High)" in line
+    cap = cv2.VideoCapture(str(f))
+    assert int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") in (b"h264", b"avc1")
+    cap.release()
+    data = f.read_bytes()
+    assert data.index(b"moov") < data.index(b"mdat")  # +faststart: the index comes first
+
+
+def test_mp4_without_the_extra_is_mp4v_and_says_so_once(tmp_path, monkeypatch, caplog):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import fails as if not installed
+    monkeypatch.setitem(previews._state, "told_mp4v", False)
+    frames = torch.rand(3, 3, 16, 20)
+    with caplog.at_level(logging.WARNING, logger="vecsketch"):
+        a = E.write_mp4(frames, tmp_path / "a.mp4", fps=5)
+        b = E.write_mp4(frames, tmp_path / "b.mp4", fps=5)
+    told = [r for r in caplog.records if "vecsketch[video]" in r.getMessage()]
+    assert len(told) == 1 and "MPEG-4 Part 2" in told[0].getMessage()
+    assert mp4_codec(a) == mp4_codec(b) == "mp4v"
+    with pytest.raises(ImportError, match=r"pip install 'vecsketch\[video\]'"):
+        E.write_mp4(frames, tmp_path / "c.mp4", fps=5, codec="h264")
+    assert not (tmp_path / "c.mp4").exists()
+    monkeypatch.undo()
+    if importlib.util.find_spec("imageio_ffmpeg") is not None:
+        assert "mpeg4" in _ffmpeg_stream_line(E.write_mp4(frames, tmp_path / "d.mp4", fps=5,
+                                                          codec="mp4v"))  # fmt: skip
+
+
+def test_mp4_writer_errors(tmp_path, monkeypatch):
+    frames = torch.rand(2, 3, 16, 20)
+    with pytest.raises(ValueError, match="codec must be one of auto, h264, mp4v, got 'x264'"):
+        E.write_mp4(frames, tmp_path / "a.mp4", fps=5, codec="x264")
+    # An encoder that fails: a clear error with its exit code; nothing left behind.
+    monkeypatch.setattr(previews, "_ffmpeg_exe", lambda: shutil.which("false"))
+    with pytest.raises(
+        RuntimeError, match=r"ffmpeg \(.*false\) failed to write H.264 to .*a\.mp4 \(exit 1\)"
+    ):
+        E.write_mp4(frames, tmp_path / "a.mp4", fps=5)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mp4_codec_reads_the_sample_description(tmp_path):
+    v = moving_video(T=2)
+    E.write_gif(v, tmp_path / "a.gif")
+    assert mp4_codec(tmp_path / "a.gif") is None  # not an MP4
+    E.write_mp4(v, tmp_path / "m.mp4", codec="mp4v")  # OpenCV: moov after mdat
+    assert mp4_codec(tmp_path / "m.mp4") == "mp4v"
+    data = (tmp_path / "m.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 2])  # truncated: no moov
+    assert mp4_codec(tmp_path / "cut.mp4") is None
+    with pytest.raises(FileNotFoundError):
+        mp4_codec(tmp_path / "missing.mp4")
 
 
 # ------------------------------------------------------------------------------ bad input

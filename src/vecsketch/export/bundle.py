@@ -6,15 +6,18 @@ Layout of ``out_dir`` (keys of the returned dict in brackets)::
     sketch.svg        [svg]         animated SVG (SMIL), plays in browsers
     svg/frame_00000.svg ... [svg_frames]  one editable SVG per frame (folder)
     png/frame_00000.png ... [png]         our rendering of each frame (folder)
-    sketch.mp4        [mp4]         mp4v (desktop players)
+    sketch.mp4        [mp4]         H.264 with the ``video`` extra (every player), else mp4v
     sketch.webm       [webm]        VP8 (browsers)
     sketch.gif        [gif]         animated GIF
     input.{mp4,webm,gif}   [input_mp4, ...]    the clip, when ``clip`` is given
     overlay.{mp4,webm,gif} [overlay_mp4, ...]  the sketch over the clip, when ``clip`` is given
     preview.png       [preview]     contact sheet: a few frames, input | sketch | overlay
-    index.html        [html]        input | sketch | overlay side by side
+    index.html        [html]        the viewer: input | sketch | overlay on one clock, controls,
+                                    links to everything above
 
 ``html`` brings in what it links: ``svg``, and with a clip ``webm`` unless ``gif`` is requested.
+The page's input and overlay panels play the H.264 MP4 or the WebM, whichever the browser
+decodes first (the GIF only when neither was written: it cannot follow the page's clock).
 """
 
 from __future__ import annotations
@@ -32,7 +35,13 @@ from vecsketch.export.composite import contact_sheet, overlay_frames
 from vecsketch.export.fills import require_video
 from vecsketch.export.frame_svg import frame_svgs
 from vecsketch.export.html import html_page
-from vecsketch.export.previews import write_gif, write_mp4, write_png_frames, write_webm
+from vecsketch.export.previews import (
+    mp4_codec,
+    write_gif,
+    write_mp4,
+    write_png_frames,
+    write_webm,
+)
 from vecsketch.export.render import render
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip, write_image
@@ -141,9 +150,16 @@ def export_all(
             step("preview", write_image, out_dir / "preview.png",
                  contact_sheet(video, frames).clamp(0, 1))  # fmt: skip
         if "html" in fmts:
-            media = next((f for f in ("webm", "gif") if f in movies), None)
-            linked = frames is not None and media is not None
-            original = f"input.{media}" if linked else None
-            overlay = f"overlay.{media}" if linked else None
-            step("html", html_page, out_dir, original=original, overlay=overlay)
+            original = _page_media(out, "input") if frames is not None else None
+            overlay = _page_media(out, "overlay") if frames is not None else None
+            step("html", html_page, out_dir, original=original, overlay=overlay, video=video)
     return out
+
+
+def _page_media(out: dict[str, Path], prefix: str) -> list[str] | None:
+    """The page's files for the input or overlay panel: what a browser can seek, best first."""
+    mp4, webm, gif = (f"{prefix}_{f}" for f in ("mp4", "webm", "gif"))
+    h264 = mp4 in out and (mp4_codec(out[mp4]) or "").startswith("avc1")
+    videos = ([mp4] if h264 else []) + ([webm] if webm in out else [])
+    keys = videos or [k for k in (gif, mp4) if k in out][:1]
+    return [out[k].name for k in keys] or None

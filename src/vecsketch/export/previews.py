@@ -5,12 +5,17 @@ Every writer takes a *source*: a :class:`SketchVideo` (rendered with
 rendered frames (T, 3, H, W) float in [0, 1] (then ``fps`` is required for the movies, and
 ``scale``/``background`` must stay at their defaults). Files are written atomically.
 
-Codecs (what the ``opencv-python-headless`` wheels can encode, checked with OpenCV 5.1; there is
-no H.264 encoder in them):
+Codecs:
 
-- ``.mp4``: MPEG-4 Part 2 (``mp4v``). Plays in VLC, mpv, ffmpeg-based players and most
-  desktop players, **not** in Chromium or Firefox.
-- ``.webm``: VP8 (``VP80``). Plays in every current browser: the HTML page uses it.
+- ``.mp4``: H.264 (High profile, yuv420p, ``+faststart``: the index first, so a browser starts
+  playing before the whole file is read) when the ``video`` extra is installed
+  (``pip install 'vecsketch[video]'``: ``imageio-ffmpeg``, whose wheel ships an ffmpeg binary
+  with libx264); raw RGB frames are piped to it. Plays in every browser and desktop player.
+  Without it the file is MPEG-4 Part 2 (``mp4v``, what the ``opencv-python-headless`` wheels
+  encode: they have no H.264 encoder), which desktop players play but Chromium and Firefox do
+  not; a log line says so once. ``codec=`` picks one explicitly; :func:`mp4_codec` reads back
+  which one a file holds.
+- ``.webm``: VP8 (``VP80``, OpenCV). Plays in every current browser.
 - ``.gif``: Pillow, adaptive 256-colour palette per frame, looping. GIF delays are whole
   centiseconds, so frame t starts at round(100 t / fps) cs (no drift over the loop); Pillow merges
   identical consecutive frames into one longer frame.
@@ -22,9 +27,14 @@ row/column repeated), since OpenCV would otherwise crop silently.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import struct
+import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +47,18 @@ from vecsketch.export.render import render
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import to_uint8
 
-__all__ = ["write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations"]
+__all__ = [
+    "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "mp4_codec",
+    "MP4_CODECS",
+]  # fmt: skip
 
 Source = SketchVideo | torch.Tensor
+
+#: ``codec=`` values of :func:`write_mp4`: "auto" is H.264 when imageio-ffmpeg is installed.
+MP4_CODECS = ("auto", "h264", "mp4v")
+_INSTALL = "pip install 'vecsketch[video]'"
+_log = logging.getLogger("vecsketch")
+_state = {"told_mp4v": False}  # the mp4v fallback is reported once per process
 
 
 def _frames(
@@ -126,13 +145,19 @@ def _quiet_native_stderr() -> Iterator[None]:
         os.close(saved)
 
 
-def _write_cv2(path: Path, arr: np.ndarray, fps: float, fourcc: str) -> Path:
-    import cv2
-
-    if arr.shape[1] % 2 or arr.shape[2] % 2:  # both codecs need even sizes
+def _even(arr: np.ndarray) -> np.ndarray:
+    """Pad (T, H, W, 3) to even H and W by repeating the last row/column (yuv420p needs it)."""
+    if arr.shape[1] % 2 or arr.shape[2] % 2:
         arr = np.pad(
             arr, ((0, 0), (0, arr.shape[1] % 2), (0, arr.shape[2] % 2), (0, 0)), mode="edge"
         )
+    return arr
+
+
+def _write_cv2(path: Path, arr: np.ndarray, fps: float, fourcc: str) -> Path:
+    import cv2
+
+    arr = _even(arr)
     h, w = arr.shape[1:3]
     with atomic_target(path) as tmp:
         with _quiet_native_stderr():
@@ -150,6 +175,134 @@ def _write_cv2(path: Path, arr: np.ndarray, fps: float, fourcc: str) -> Path:
     return path
 
 
+def _ffmpeg_exe() -> str | None:
+    """The ffmpeg binary of the ``video`` extra (imageio-ffmpeg), or None without it."""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        return None
+    try:
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError:  # a platform without a bundled binary and no ffmpeg configured
+        return None
+
+
+def _write_h264(path: Path, arr: np.ndarray, fps: float, exe: str) -> Path:
+    arr = _even(arr)
+    h, w = arr.shape[1:3]
+    rate = Fraction(fps).limit_denominator(1_001_000)  # exact for 12, 24, 30000/1001 ...
+    gop = max(1, round(fps))  # a key frame every second: the viewer seeks frame by frame
+    with atomic_target(path) as tmp:
+        cmd = [exe, "-hide_banner", "-loglevel", "error", "-y",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+               "-framerate", f"{rate.numerator}/{rate.denominator}", "-i", "pipe:0",
+               "-an", "-c:v", "libx264", "-preset", "medium", "-crf", "18", "-g", str(gop),
+               "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", str(tmp)]  # fmt: skip
+        # stderr goes to a file, not a pipe: a full pipe would block ffmpeg while we write.
+        with tempfile.TemporaryFile() as err:
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                    stderr=err)  # fmt: skip
+            try:
+                for im in arr:
+                    proc.stdin.write(np.ascontiguousarray(im).tobytes())
+            except BrokenPipeError:  # ffmpeg quit early; its message is read below
+                pass
+            finally:
+                with contextlib.suppress(BrokenPipeError):
+                    proc.stdin.close()
+                code = proc.wait()
+            err.seek(0)
+            message = err.read().decode("utf-8", "replace").strip()
+        if code != 0:
+            raise RuntimeError(
+                f"ffmpeg ({exe}) failed to write H.264 to {path} (exit {code}): "
+                f"{message[-1000:] or 'no message'}"
+            )
+    return path
+
+
+def _mp4_boxes(data: bytes, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
+    """(type, payload start, payload end) of each ISO-BMFF box in ``data[start:end]``."""
+    pos = start
+    while pos + 8 <= end:
+        size, kind = struct.unpack(">I4s", data[pos : pos + 8])
+        head = 8
+        if size == 1:
+            if pos + 16 > end:
+                return
+            size = struct.unpack(">Q", data[pos + 8 : pos + 16])[0]
+            head = 16
+        elif size == 0:
+            size = end - pos
+        if size < head or pos + size > end:
+            return
+        yield kind, pos + head, pos + size
+        pos += size
+
+
+def _child(data: bytes, start: int, end: int, kind: bytes) -> tuple[int, int] | None:
+    for k, a, b in _mp4_boxes(data, start, end):
+        if k == kind:
+            return a, b
+    return None
+
+
+def _top_level_moov(path: Path) -> bytes | None:
+    with open(path, "rb") as f:
+        while True:
+            head = f.read(8)
+            if len(head) < 8:
+                return None
+            size, kind = struct.unpack(">I4s", head)
+            skip = 8
+            if size == 1:
+                size = struct.unpack(">Q", f.read(8))[0]
+                skip = 16
+            if kind == b"moov":
+                return f.read(size - skip) if size else f.read()
+            if size == 0 or size < skip:
+                return None
+            f.seek(size - skip, os.SEEK_CUR)
+
+
+def mp4_codec(path: str | os.PathLike) -> str | None:
+    """The codec of the first video track of an MP4 file, as an RFC 6381 ``codecs`` value.
+
+    Reads the sample description (``moov/trak/mdia/minf/stbl/stsd``) without decoding:
+    ``"avc1.PPCCLL"`` for H.264 (profile, constraint flags and level in hex, from ``avcC``, as
+    a browser's ``type="video/mp4; codecs=..."`` wants it), otherwise the sample entry's
+    four-character code (``"mp4v"``: MPEG-4 Part 2). None when the file has no video track or
+    is not an MP4. Raises ``FileNotFoundError`` when ``path`` does not exist.
+    """
+    moov = _top_level_moov(Path(path))
+    if moov is None:
+        return None
+    for kind, a, b in _mp4_boxes(moov, 0, len(moov)):
+        if kind != b"trak":
+            continue
+        mdia = _child(moov, a, b, b"mdia")
+        hdlr = mdia and _child(moov, *mdia, b"hdlr")
+        if not hdlr or moov[hdlr[0] + 8 : hdlr[0] + 12] != b"vide":  # version/flags, pre_defined
+            continue
+        box = mdia
+        for name in (b"minf", b"stbl", b"stsd"):
+            box = box and _child(moov, *box, name)
+        if not box or box[1] - box[0] < 16:
+            continue
+        entry_start, entry_end = box[0] + 8, box[1]  # after version/flags and entry count
+        entry = next(_mp4_boxes(moov, entry_start, entry_end), None)
+        if entry is None:
+            continue
+        code = entry[0].decode("latin-1")
+        if code in ("avc1", "avc3"):
+            # VisualSampleEntry has 78 bytes of fields before its child boxes (ISO 14496-12).
+            avcc = _child(moov, entry[1] + 78, entry[2], b"avcC")
+            if avcc and avcc[1] - avcc[0] >= 4:
+                return code + "." + moov[avcc[0] + 1 : avcc[0] + 4].hex()
+        return code
+    return None
+
+
 def _suffix(name: str, path: str | os.PathLike, suffixes: tuple[str, ...]) -> Path:
     path = Path(path)
     if path.suffix.lower() not in suffixes:
@@ -164,19 +317,36 @@ def write_mp4(
     fps: float | None = None,
     scale: float = 1.0,
     background: float | torch.Tensor = 1.0,
+    codec: str = "auto",
 ) -> Path:
-    """Write an MPEG-4 Part 2 (``mp4v``) ``.mp4`` (desktop players; browsers want WebM).
+    """Write an ``.mp4``: H.264 with the ``video`` extra, else MPEG-4 Part 2 (see module doc).
 
     Args:
         source: a SketchVideo or frames (T, 3, H, W) in [0, 1].
         path: output file ending in ``.mp4``.
         fps: frame rate (default the video's; required for frames).
         scale, background: rendering options (SketchVideo only).
+        codec: one of :data:`MP4_CODECS`: "auto" (H.264 when ``imageio-ffmpeg`` is installed,
+            otherwise mp4v and a log line once), "h264" (``ImportError`` without it) or "mp4v".
     Returns:
         The path. T frames of H' x W' (rounded up to even sizes).
     """
     path = _suffix("path", path, (".mp4", ".m4v"))
+    if codec not in MP4_CODECS:
+        raise ValueError(f"codec must be one of {', '.join(MP4_CODECS)}, got {codec!r}")
     arr, rate = _frames(source, fps, scale, background, need_fps=True)
+    exe = _ffmpeg_exe() if codec != "mp4v" else None
+    if exe is not None:
+        return _write_h264(path, arr, rate, exe)
+    if codec == "h264":
+        raise ImportError(f"codec='h264' needs imageio-ffmpeg: {_INSTALL}")
+    if codec == "auto" and not _state["told_mp4v"]:
+        _state["told_mp4v"] = True
+        _log.warning(
+            "vecsketch: writing .mp4 as MPEG-4 Part 2 (mp4v), which browsers do not play; "
+            "%s for H.264",
+            _INSTALL,
+        )
     return _write_cv2(path, arr, rate, "mp4v")
 
 
