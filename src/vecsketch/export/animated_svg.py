@@ -13,7 +13,7 @@ Structure (docs/export.md)::
 With ``calcMode="discrete"`` value i holds from keyTimes[i] * dur to keyTimes[i + 1] * dur, so
 frame t is shown during [t / fps, (t + 1) / fps) and the loop restarts at T / fps. The static
 ``d`` and ``stroke-width`` are frame 0, which is what a renderer without SMIL shows (and what
-``vecsketch.svg.load_svg`` reads at scale 1). Numbers use :mod:`vecsketch.export.svg_attrs`, so
+``vecsketch.svg.load_svg`` reads at scale 1). Numbers are spelled by :mod:`vecsketch.svg`, so
 every value parses back to the video's tensors bit-exactly. ``scale`` sets the displayed size
 only (the ``viewBox`` stays the canvas): a pure vector zoom, coordinates unchanged.
 """
@@ -26,8 +26,11 @@ from xml.sax.saxutils import quoteattr
 
 from vecsketch.atomic import write_text_atomic
 from vecsketch.export.fills import get_fills, require_video
-from vecsketch.export.svg_attrs import digits_for, fill_attributes, fmt, path_data, rgb
+from vecsketch.export.svg_attrs import fill_attributes
 from vecsketch.sketch_video import SketchVideo
+from vecsketch.svg import digits_for, path_data
+from vecsketch.svg import format_number as fmt
+from vecsketch.svg import rgb_percent as rgb
 
 __all__ = ["animated_svg", "animated_svg_string", "key_times"]
 

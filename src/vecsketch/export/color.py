@@ -2,8 +2,9 @@
 
 A colour is given as
 
-- a string: ``"#rgb"``, ``"#rrggbb"``, ``"#rrggbbaa"`` or a basic name (``"black"``, ``"red"``,
-  ``"navy"``, ... see :data:`NAMED_COLORS`);
+- a string: ``"#rgb"``, ``"#rrggbb"``, ``"#rrggbbaa"``, ``"rgb(...)"``/``"rgba(...)"`` or a CSS
+  colour name (``"black"``, ``"red"``, ``"navy"``, ... see :data:`NAMED_COLORS`), parsed by
+  :func:`vecsketch.color.parse_css_color` (the parser :func:`vecsketch.svg.load_svg` uses);
 - a sequence or tensor of 3 (RGB) or 4 (straight RGBA) floats in [0, 1];
 - a tensor or nested sequence of shape (N, 3) or (N, 4): one colour per stroke.
 
@@ -12,42 +13,26 @@ Three components mean "RGB only": the caller keeps its own opacity.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 
 import torch
 
 from vecsketch._checks import describe, require_finite, require_range
+from vecsketch.color import NAMED_COLORS, parse_css_color
 
 __all__ = ["ColorLike", "NAMED_COLORS", "parse_color"]
 
 ColorLike = str | Sequence[float] | Sequence[Sequence[float]] | torch.Tensor
 
-NAMED_COLORS: dict[str, tuple[int, int, int]] = {
-    "black": (0, 0, 0), "white": (255, 255, 255), "red": (255, 0, 0), "green": (0, 128, 0),
-    "blue": (0, 0, 255), "yellow": (255, 255, 0), "cyan": (0, 255, 255), "magenta": (255, 0, 255),
-    "gray": (128, 128, 128), "grey": (128, 128, 128), "orange": (255, 165, 0),
-    "purple": (128, 0, 128), "brown": (165, 42, 42), "navy": (0, 0, 128),
-}  # fmt: skip
-# Same table as vecsketch.svg reads, so a name written by the CLI reads back the same.
-
-_HEX = re.compile(r"#([0-9a-fA-F]{3}|[0-9a-fA-F]{6}|[0-9a-fA-F]{8})")
-
 
 def _parse_string(name: str, text: str) -> list[float]:
-    t = text.strip().lower()
-    if t in NAMED_COLORS:
-        return [v / 255.0 for v in NAMED_COLORS[t]]
-    m = _HEX.fullmatch(t)
-    if m:
-        h = m.group(1)
-        if len(h) == 3:
-            h = "".join(ch * 2 for ch in h)
-        return [int(h[i : i + 2], 16) / 255.0 for i in range(0, len(h), 2)]
-    raise ValueError(
-        f"{name} must be '#rgb', '#rrggbb', '#rrggbbaa', a basic colour name "
-        f"({', '.join(sorted(NAMED_COLORS))}) or 3/4 floats in [0, 1], got {text!r}"
-    )
+    try:
+        return list(parse_css_color(text, name=name))
+    except ValueError:
+        raise ValueError(
+            f"{name} must be '#rgb', '#rrggbb', '#rrggbbaa', 'rgb(...)', a CSS colour name "
+            f"(e.g. black, red, navy) or 3/4 floats in [0, 1], got {text!r}"
+        ) from None
 
 
 def parse_color(

@@ -2,7 +2,7 @@
 
 Each file reads back with :func:`vecsketch.svg.load_svg` to exactly the frame's points, widths
 and colours. Filled strokes get ``fill``/``fill-opacity``/``fill-rule`` instead of
-``fill="none"`` on their ``<path>`` (``load_svg`` reads the strokes and ignores fills).
+``fill="none"`` on their ``<path>`` (``load_svg`` reads them back as its ``fills`` attribute).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from pathlib import Path
 from vecsketch._checks import describe
 from vecsketch.atomic import write_text_atomic
 from vecsketch.export.fills import get_fills, require_video
-from vecsketch.export.svg_attrs import digits_for, fill_attributes
+from vecsketch.export.svg_attrs import fill_attributes
 from vecsketch.sketch_video import SketchVideo
-from vecsketch.svg import save_svg, svg_string
+from vecsketch.svg import digits_for, save_svg, svg_string
 
 __all__ = ["frame_svg_string", "frame_svgs", "frame_names"]
 
