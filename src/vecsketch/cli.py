@@ -397,6 +397,7 @@ def cmd_render(args) -> int:
     from PIL import Image
 
     from vecsketch import SketchVideo, load_svg
+    from vecsketch.atomic import atomic_target
     from vecsketch.export import Fills, render, with_fills
     from vecsketch.export.color import parse_color
 
@@ -409,8 +410,10 @@ def cmd_render(args) -> int:
         video = with_fills(video, fills)
     img = render(video, background=rgb, scale=args.scale)[0]
     out = Path(args.png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray((img.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(out)
+    with atomic_target(out) as tmp:  # a failed or interrupted write leaves no partial PNG
+        Image.fromarray((img.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(
+            tmp, format="PNG"
+        )
     print(f"wrote {out} ({img.shape[2]}x{img.shape[1]}, {s.points.shape[0]} strokes"
           + (f", {len(filled)} filled)" if filled else ")"))  # fmt: skip
     return 0
