@@ -1,26 +1,41 @@
 """The ``vecsketch`` command: sketch a clip, run the demo, render an SVG, re-export a sketch.
 
     vecsketch sketch INPUT --out DIR [--masks DIR] [--strokes N] [--steps K] [--clip-weights PATH]
-                     [--device cpu|cuda] [--resume] ...
-    vecsketch demo --out DIR
+                     [--device cpu|cuda] [--resume | --force] ...
+    vecsketch demo --out DIR [--quick] [--resume | --force]
     vecsketch render FILE.svg --png OUT
     vecsketch apply SKETCH.npz --out DIR [--recolor C] [--width-scale F] [--scale F] [--fill C] ...
 
-Errors are one line on stderr (exit status 2); an interruption keeps the last checkpoint and says
-how to resume (exit status 130).
+The defaults shown are :class:`~vecsketch.SketchConfig`'s. Every input is checked before any
+training starts. An ``--out`` folder that holds an earlier run is refused unless ``--resume``
+continues it or ``--force`` replaces it (``--force`` removes only the files vecsketch writes), so
+after a run the folder holds exactly what that run wrote (beside any files of the user's).
+
+User errors are one line on stderr (exit status 2). Anything else is a bug in vecsketch: its
+traceback is kept, followed by a line asking to report it (exit status 1). ``VECSKETCH_DEBUG=1``
+re-raises every error. Ctrl-C and SIGTERM stop after the current step, keep the checkpoint and
+say how to resume (exit status 130).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import re
+import signal
 import sys
+import threading
 import time
+import traceback
+from collections.abc import Iterator
 from pathlib import Path
 
 DEMO_HELP = (
     "run the whole pipeline on the library's own synthetic clip (a few minutes on 2 CPU cores)"
 )
+
+BUG_REPORT = "this is a bug in vecsketch; please report it with the traceback above"
 
 
 class CliError(Exception):
@@ -45,6 +60,11 @@ def _nonneg_int(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {v}")
     return v
+
+
+def _count_or_all(text: str) -> int | None:
+    """A positive count, or ``all`` (None: every frame)."""
+    return None if text.strip().lower() == "all" else _positive_int(text)
 
 
 def _positive_float(text: str) -> float:
@@ -83,7 +103,29 @@ def _add_application_options(p: argparse.ArgumentParser) -> None:
                    help="overlay the sketch on this image or video (e.g. an inpainted background)")  # fmt: skip
 
 
+def _add_out_options(p: argparse.ArgumentParser, *, resumable: bool) -> None:
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    g = p.add_mutually_exclusive_group()
+    if resumable:
+        g.add_argument("--resume", action="store_true",
+                       help="continue the run in --out (after Ctrl-C, SIGTERM or a crash)")  # fmt: skip
+    g.add_argument("--force", action="store_true",
+                   help="replace the earlier run in --out: removes the files vecsketch wrote "
+                   "there (never other files)")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from vecsketch.clip.loading import MODEL_NAMES
+    from vecsketch.sketcher import SketchConfig
+
+    d = SketchConfig.defaults()  # the one source of the defaults shown and used here
+
+    def default(name: str, none: str = "none") -> str:
+        v = d[name]
+        if v is None:
+            return none
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
     ap = argparse.ArgumentParser(
         prog="vecsketch",
         description="Temporally coherent sketch videos of cubic Bézier strokes, exported as SVG.",
@@ -97,52 +139,41 @@ def build_parser() -> argparse.ArgumentParser:
         help="sketch a video file or a folder of frames",
         description="Sketch a clip: train a layered neural atlas, initialise strokes across frames, "
         "optimise them, and write the animated SVG, per-frame SVGs, PNG/MP4/GIF previews, the "
-        "overlay, an HTML page and the atlas outputs into --out.",
+        "overlay, an HTML page and the atlas outputs into --out. Every input is checked before "
+        "training starts.",
     )
     sk.add_argument(
         "input", metavar="INPUT", help="a video file (mp4, ...) or a folder of frames (jpg/png)"
     )
-    sk.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    _add_out_options(sk, resumable=True)
     sk.add_argument(
         "--masks", metavar="DIR", help="folder of foreground masks (8-bit, >127 = foreground)"
     )
-    sk.add_argument(
-        "--strokes",
-        type=_positive_int,
-        default=64,
-        metavar="N",
-        help="strokes per frame (default 64)",
-    )
-    sk.add_argument(
-        "--steps",
-        type=_nonneg_int,
-        default=300,
-        metavar="K",
-        help="optimisation steps (default 300)",
-    )
-    sk.add_argument("--refine-steps", type=_nonneg_int, default=0, metavar="K",
-                    help="consistency-only steps afterwards (reference code: 500)")  # fmt: skip
-    sk.add_argument(
-        "--warmup-steps",
-        type=_nonneg_int,
-        default=300,
-        metavar="K",
-        help="warm-up steps (paper: 300)",
-    )
-    sk.add_argument(
-        "--width",
-        type=_positive_float,
-        default=1.5,
-        metavar="PX",
-        help="stroke width (default 1.5)",
-    )
-    sk.add_argument("--frames-per-step", type=_positive_int, default=4, metavar="K",
-                    help="frames compared per step (default 4; reference: 22 of 49)")  # fmt: skip
+    sk.add_argument("--strokes", type=_positive_int, default=d["num_strokes"], metavar="N",
+                    help=f"strokes per frame (default {default('num_strokes')})")  # fmt: skip
+    sk.add_argument("--steps", type=_nonneg_int, default=d["steps"], metavar="K",
+                    help=f"optimisation steps (default {default('steps')})")  # fmt: skip
+    sk.add_argument("--refine-steps", type=_nonneg_int, default=d["refine_steps"], metavar="K",
+                    help=f"consistency-only steps afterwards (default {default('refine_steps')}; "
+                    "reference code: 500)")  # fmt: skip
+    sk.add_argument("--warmup-steps", type=_nonneg_int, default=d["warmup_steps"], metavar="K",
+                    help=f"warm-up steps through the atlas (default {default('warmup_steps')}; "
+                    "paper: 300)")  # fmt: skip
+    sk.add_argument("--width", type=_positive_float, default=d["width"], metavar="PX",
+                    help=f"stroke width (default {default('width')})")  # fmt: skip
+    sk.add_argument("--frames-per-step", type=_count_or_all, default=d["frames_per_step"],
+                    metavar="K|all", help="frames compared per step (default "
+                    f"{default('frames_per_step', 'all')}; reference: 22 of 49)")  # fmt: skip
+    sk.add_argument("--frames-per-chunk", type=_positive_int, default=d["frames_per_chunk"],
+                    metavar="K", help="evaluate a step's frames K at a time, a backward pass each: "
+                    "the same result in less memory (default "
+                    f"{default('frames_per_chunk', 'all at once')})")  # fmt: skip
     sk.add_argument("--clip-weights", metavar="PATH",
                     help="CLIP weights (e.g. RN101.pt) for the semantic loss; default: $VECSKETCH_CLIP_WEIGHTS "
                     "or ~/.cache/clip, else the weights-free edge loss")  # fmt: skip
-    sk.add_argument("--clip-model", default="RN101", choices=["RN50", "RN101", "ViT-B/32", "ViT-B/16"],
-                    help="which CLIP tower the weights are (default RN101, the paper's)")  # fmt: skip
+    sk.add_argument("--clip-model", default=d["clip_model"], choices=MODEL_NAMES,
+                    help=f"which CLIP tower the weights are (default {default('clip_model')}, "
+                    "the paper's)")  # fmt: skip
     sk.add_argument(
         "--max-frames", type=_positive_int, metavar="N", help="use the first N frames (paper: 50)"
     )
@@ -156,34 +187,39 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="a trained atlas (atlas.pt) of this clip, instead of training one",
     )
-    sk.add_argument("--atlas-seconds", type=_positive_float, default=180.0, metavar="S",
-                    help="atlas training budget in seconds (default 180)")  # fmt: skip
+    sk.add_argument("--atlas-steps", type=_positive_int, default=d["atlas_steps"], metavar="N",
+                    help=f"atlas training steps (default {default('atlas_steps')})")  # fmt: skip
+    sk.add_argument("--atlas-seconds", type=_positive_float, default=d["atlas_seconds"],
+                    metavar="S", help="also stop the atlas training after S seconds (then the "
+                    "result depends on the machine's speed)")  # fmt: skip
     sk.add_argument(
         "--frame-wise",
         action="store_true",
         help="the per-frame baseline (no atlas, no consistency)",
     )
-    sk.add_argument(
-        "--seed", type=int, default=0, help="random seed (default 0; runs are deterministic on CPU)"
-    )
-    sk.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    sk.add_argument("--seed", type=int, default=d["seed"],
+                    help=f"random seed (default {default('seed')}); on CPU two runs with the same "
+                    "options give identical results (unless --atlas-seconds stops the atlas)")  # fmt: skip
+    sk.add_argument("--device", default=d["device"],
+                    help=f"cpu or cuda (default {default('device')})")  # fmt: skip
     sk.add_argument("--threads", type=_positive_int, default=1, metavar="N",
                     help="CPU threads (default 1: fastest on small machines, see benchmarks)")  # fmt: skip
-    sk.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    sk.add_argument("--checkpoint-every", type=_positive_int, default=d["checkpoint_every"],
+                    metavar="K", help="steps between checkpoints in --out/checkpoints (default "
+                    f"{default('checkpoint_every')}); Ctrl-C and SIGTERM save too")  # fmt: skip
     sk.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_application_options(sk)
 
     dm = sub.add_parser(
         "demo", help=DEMO_HELP, description=DEMO_HELP + "; writes everything 'sketch' writes."
     )
-    dm.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    _add_out_options(dm, resumable=True)
     dm.add_argument(
         "--quick", action="store_true", help="a much smaller run (seconds), for a smoke test"
     )
     dm.add_argument(
         "--threads", type=_positive_int, default=1, metavar="N", help="CPU threads (default 1)"
     )
-    dm.add_argument("--resume", action="store_true", help="continue an interrupted demo in --out")
     dm.add_argument("--quiet", action="store_true", help="no progress bars")
 
     rd = sub.add_parser("render", help="rasterize one of our SVG files to PNG",
@@ -209,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap_.add_argument(
         "sketch", metavar="SKETCH.npz", help="a sketch saved by 'vecsketch sketch' (sketch.npz)"
     )
-    ap_.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    _add_out_options(ap_, resumable=False)
     ap_.add_argument(
         "--input", metavar="INPUT", help="the original clip, for the overlay and the HTML page"
     )
@@ -231,6 +267,101 @@ def _setup_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
+# What the commands write into --out, by name relative to it: files, and folders with the names
+# of the files written there (anything else in --out is the user's and is never removed).
+_OUTPUT_FILES = (
+    "sketch.npz", "sketch.svg", "sketch.mp4", "sketch.webm", "sketch.gif",
+    "input.mp4", "input.webm", "input.gif", "overlay.mp4", "overlay.webm", "overlay.gif",
+    "preview.png", "index.html", "atlas.pt", "on_background.mp4", "on_background.gif",
+)  # fmt: skip
+_OUTPUT_FOLDERS = {
+    "svg": (r"frame_\d+\.svg",),
+    "png": (r"frame_\d+\.png",),
+    "on_background": (r"frame_\d+\.png",),
+    "atlas": (r"(reconstruction|comparison|alpha)\.mp4", r"atlas_(foreground|background|foreground_used)\.png",
+              r"frame_\d+_(reconstruction|alpha)\.png", r"psnr\.json"),
+    "checkpoints": (r"sketch\.pt", r"atlas\.pt", r"atlas_training/atlas_train\.pt"),
+}  # fmt: skip
+_CHECKPOINTS = "checkpoints"
+_PROBE = ".vecsketch-write-probe"
+
+
+def _run_outputs(out: Path) -> list[Path]:
+    """The files of an earlier vecsketch run in ``out`` (by the names the commands write)."""
+    found = [out / name for name in _OUTPUT_FILES if (out / name).is_file()]
+    for folder, patterns in _OUTPUT_FOLDERS.items():
+        if not (out / folder).is_dir():
+            continue
+        rx = re.compile("|".join(f"(?:{p})" for p in patterns))
+        for p in sorted((out / folder).rglob("*")):
+            if p.is_file() and rx.fullmatch(p.relative_to(out / folder).as_posix()):
+                found.append(p)
+    return found
+
+
+def _remove_run_outputs(out: Path, *, keep_checkpoints: bool, inputs=()) -> None:
+    """Remove what an earlier run wrote into ``out`` (and the folders it leaves empty), except
+    the files this run reads (``inputs``: e.g. ``--atlas out/atlas.pt``)."""
+    keep = [Path(p).resolve() for p in inputs if p]
+    for p in _run_outputs(out):
+        if keep_checkpoints and p.relative_to(out).parts[0] == _CHECKPOINTS:
+            continue
+        r = p.resolve()
+        if any(r == k or k in r.parents for k in keep):
+            continue
+        p.unlink()
+    for folder in _OUTPUT_FOLDERS:
+        if keep_checkpoints and folder == _CHECKPOINTS:
+            continue
+        root = out / folder
+        if root.is_dir():
+            for d in sorted((p for p in root.rglob("*") if p.is_dir()), reverse=True) + [root]:
+                with contextlib.suppress(OSError):  # a folder that still holds user files stays
+                    d.rmdir()
+
+
+def _prepare_out(path: str, *, resume: bool = False, force: bool = False,
+                 resumable: bool = True) -> Path:  # fmt: skip
+    """Create ``--out`` and prove it is writable (through the atomic writer, as every output);
+    refuse one that holds an earlier run unless ``--resume`` or ``--force`` says what to do.
+
+    Nothing is removed here: ``--force`` removes the earlier run once every input is checked.
+    """
+    from vecsketch.atomic import clean_stale_temporaries, write_bytes_atomic
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(out / _PROBE, b"").unlink()
+    except OSError as exc:
+        raise CliError(f"--out {out} is not writable: {exc.strerror or exc}") from None
+    clean_stale_temporaries(out)
+    if not (resume or force) and _run_outputs(out):
+        hint = "use --resume to continue it or --force to replace it" if resumable else (
+            "use --force to replace it")  # fmt: skip
+        raise CliError(f"--out {out} holds an earlier run; {hint}")
+    return out
+
+
+def _check_device(name: str) -> None:
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise CliError(f"--device must be cpu or cuda (or cuda:N), got {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CliError(f"--device {name}: CUDA is not available here (torch "
+                       f"{torch.__version__}); use --device cpu")  # fmt: skip
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise CliError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA "
+                       "device(s), numbered from 0")  # fmt: skip
+    if device.type not in ("cpu", "cuda"):
+        raise CliError(f"--device must be cpu or cuda, got {name!r}")
+
+
 def _load_input_clip(args):
     from vecsketch.video import load_clip
 
@@ -241,6 +372,18 @@ def _load_input_clip(args):
         raise CliError("--crop mask needs --masks")
     return load_clip(args.input, masks=args.masks, max_frames=getattr(args, "max_frames", None),
                      size=getattr(args, "size", None), crop=crop)  # fmt: skip
+
+
+def _load_atlas(path: str, clip, device: str):
+    """The ``--atlas`` file, checked against the clip it is to sketch."""
+    from vecsketch.atlas import LayeredAtlas
+
+    atlas = LayeredAtlas.load(path, map_location=device)
+    if (atlas.num_frames, atlas.height, atlas.width) != (len(clip), clip.height, clip.width):
+        raise CliError(f"--atlas {path} was trained on {atlas.num_frames} frames of "
+                       f"{atlas.width}x{atlas.height}, the clip is {len(clip)} frames of "
+                       f"{clip.width}x{clip.height} (check --size, --max-frames, --crop)")  # fmt: skip
+    return atlas
 
 
 def _apply(video, args):
@@ -320,50 +463,66 @@ def _print_outputs(paths: dict, out: Path) -> None:
             print(f"  {name:<14} {p}")
 
 
+def _sketcher(cfg):
+    """A :class:`VideoSketcher` whose semantic loss is built now: CLIP weights that are missing,
+    unreadable, unsafe or of another architecture fail before the atlas trains."""
+    from vecsketch import VideoSketcher
+
+    sketcher = VideoSketcher(cfg)
+    sketcher.semantic_loss()  # cached: fit uses this one
+    return sketcher
+
+
 def cmd_sketch(args) -> int:
     from vecsketch import SketchConfig
 
     _setup_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    out = _prepare_out(args.out, resume=args.resume, force=args.force)
+    _check_device(args.device)
+    if args.atlas and args.frame_wise:
+        raise CliError("--atlas is not used by --frame-wise (the baseline has no atlas)")
+    if args.clip_weights and not Path(args.clip_weights).expanduser().exists():
+        raise CliError(f"--clip-weights {args.clip_weights}: no such file")
     clip = _load_input_clip(args)
     print(f"clip: {clip.num_frames} frames of {clip.height}x{clip.width} from {args.input}"
           + (" with masks" if clip.masks is not None else " (no masks)"))  # fmt: skip
     cfg = SketchConfig(
         num_strokes=args.strokes, steps=args.steps, refine_steps=args.refine_steps,
         warmup_steps=args.warmup_steps, width=args.width, frames_per_step=args.frames_per_step,
-        clip_weights=args.clip_weights, clip_model=args.clip_model, atlas_seconds=args.atlas_seconds,
-        frame_wise=args.frame_wise, seed=args.seed, device=args.device, progress=not args.quiet,
+        frames_per_chunk=args.frames_per_chunk, clip_weights=args.clip_weights,
+        clip_model=args.clip_model, atlas_steps=args.atlas_steps, atlas_seconds=args.atlas_seconds,
+        frame_wise=args.frame_wise, seed=args.seed, device=args.device,
+        checkpoint_every=args.checkpoint_every, progress=not args.quiet,
     )  # fmt: skip
-    return _run(cfg, clip, out, args, t0, atlas_path=args.atlas)
+    atlas = _load_atlas(args.atlas, clip, cfg.device) if args.atlas else None
+    return _run(_sketcher(cfg), clip, out, args, t0, atlas=atlas)
 
 
-def _run(cfg, clip, out: Path, args, t0: float, atlas_path=None) -> int:
-    from vecsketch import VideoSketcher
-
-    atlas = None
-    if atlas_path:
-        from vecsketch.atlas import LayeredAtlas
-
-        atlas = LayeredAtlas.load(atlas_path, map_location=cfg.device)
-    sketcher = VideoSketcher(cfg)
+def _run(sketcher, clip, out: Path, args, t0: float, atlas=None) -> int:
+    """Fit and export into ``out``; every input has been checked."""
+    inputs = [getattr(args, name, None) for name in ("input", "masks", "atlas", "background")]
+    if args.force:
+        _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
     try:
         video = sketcher.fit(
-            clip, atlas=atlas, checkpoint_dir=out / "checkpoints", resume=args.resume
+            clip, atlas=atlas, checkpoint_dir=out / _CHECKPOINTS, resume=args.resume
         )
+        # A resumed run's earlier exports go: the folder then holds exactly this run's files.
+        _remove_run_outputs(out, keep_checkpoints=True, inputs=inputs)
+        video.save(out / "sketch.npz")  # the result is safe before any export runs
+        paths = {}
+        if sketcher.atlas is not None:
+            paths["atlas"] = sketcher.atlas.save(out / "atlas.pt")
+            sketcher.atlas.export(out / "atlas", clip)
+            paths["atlas outputs"] = out / "atlas"
+        video, background = _apply(video, args)
+        paths.update(_export(video, out, clip, background, args.quiet))
     except KeyboardInterrupt:
-        print(f"\ninterrupted: progress is saved in {out / 'checkpoints'}; "
-              f"run the same command with --resume to continue", file=sys.stderr)  # fmt: skip
+        how = "--resume" + (" (instead of --force)" if args.force else "")
+        print(f"\ninterrupted: progress is saved in {out / _CHECKPOINTS}; "
+              f"run the same command with {how} to continue", file=sys.stderr)  # fmt: skip
         return 130
-    video.save(out / "sketch.npz")  # the result is safe before any export runs
-    paths = {}
-    if sketcher.atlas is not None:
-        paths["atlas"] = sketcher.atlas.save(out / "atlas.pt")
-        sketcher.atlas.export(out / "atlas", clip)
-        paths["atlas outputs"] = out / "atlas"
-    video, background = _apply(video, args)
-    paths.update(_export(video, out, clip, background, args.quiet))
     _print_outputs(paths, out)
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -375,20 +534,20 @@ def cmd_demo(args) -> int:
 
     _setup_threads(args.threads)
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _prepare_out(args.out, resume=args.resume, force=args.force)
+    # Step budgets throughout (no time limits), so the demo gives the same sketch everywhere.
     if args.quick:
         clip = synthetic_clip(frames=8, size=64)
-        cfg = SketchConfig(num_strokes=12, steps=20, warmup_steps=20, atlas_steps=150, atlas_seconds=None,
+        cfg = SketchConfig(num_strokes=12, steps=20, warmup_steps=20, atlas_steps=150,
                            progress=not args.quiet)  # fmt: skip
     else:
         clip = synthetic_clip(frames=24, size=128)
-        cfg = SketchConfig(num_strokes=32, steps=300, warmup_steps=150, atlas_seconds=100.0,
+        cfg = SketchConfig(num_strokes=32, steps=300, warmup_steps=150, atlas_steps=1200,
                            progress=not args.quiet)  # fmt: skip
     print(f"demo: the synthetic clip, {clip.num_frames} frames of {clip.height}x{clip.width}")
     for name in ("recolor", "width_scale", "scale", "fill", "background"):
         setattr(args, name, None)
-    return _run(cfg, clip, out, args, t0)
+    return _run(_sketcher(cfg), clip, out, args, t0)
 
 
 def cmd_render(args) -> int:
@@ -419,9 +578,12 @@ def cmd_render(args) -> int:
 def cmd_apply(args) -> int:
     from vecsketch import SketchVideo
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    video = SketchVideo.load(args.sketch)
+    out = _prepare_out(args.out, force=args.force, resumable=False)
+    sketch = Path(args.sketch)
+    if sketch.is_file() and sketch.resolve() == (out / "sketch.npz").resolve():
+        raise CliError(f"{sketch} lies in --out {out}, where apply writes its own sketch.npz: "
+                       "choose another --out")  # fmt: skip
+    video = SketchVideo.load(sketch)
     clip = None
     if args.input:
         args.size = (video.height, video.width)
@@ -429,6 +591,9 @@ def cmd_apply(args) -> int:
         args.max_frames = video.num_frames
         clip = _load_input_clip(args)
     video, background = _apply(video, args)
+    if args.force:
+        inputs = [args.sketch, args.input, args.masks, args.background]
+        _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
     paths = _export(video, out, clip, background, False)
     _print_outputs(paths, out)
     return 0
@@ -442,6 +607,35 @@ def _one_line_warnings() -> None:
         print(f"vecsketch: warning: {message}", file=file or sys.stderr)
 
     warnings.showwarning = show
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (kill, Slurm, container runtimes) stops a command as Ctrl-C does: training saves
+    after the current step (its own handler, :class:`vecsketch.interrupt.InterruptFlag`, takes
+    over while it runs), and anywhere else the command ends with status 130, not killed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    """Errors the user can act on (bad files, options, folders, a missing extra, memory);
+    anything else (TypeError, RuntimeError, ...) from inside vecsketch is a bug."""
+    if isinstance(exc, (CliError, ValueError, OSError, ImportError, MemoryError)):
+        return True
+    import torch
+
+    return isinstance(exc, torch.cuda.OutOfMemoryError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -458,20 +652,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     commands = {"sketch": cmd_sketch, "demo": cmd_demo, "render": cmd_render, "apply": cmd_apply}
     try:
-        return commands[args.command](args)
+        with _sigterm_as_ctrl_c():
+            return commands[args.command](args)
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         return 130
-    except (CliError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-            PermissionError, ImportError, FloatingPointError, RuntimeError, OSError) as exc:  # fmt: skip
+    except Exception as exc:
         if os.environ.get("VECSKETCH_DEBUG"):
             raise
-        msg = str(exc).strip().splitlines()
-        print(
-            f"vecsketch {args.command}: error: {msg[0] if msg else type(exc).__name__}",
-            file=sys.stderr,
-        )
-        return 2
+        # One line: a message's lines (e.g. the places searched for CLIP weights) joined.
+        msg = " ".join(line.strip() for line in str(exc).strip().splitlines() if line.strip())
+        msg = msg or type(exc).__name__
+        if _is_user_error(exc):
+            print(f"vecsketch {args.command}: error: {msg}", file=sys.stderr)
+            return 2
+        traceback.print_exc()
+        print(f"vecsketch {args.command}: internal error: {type(exc).__name__}: {msg}; "
+              f"{BUG_REPORT}", file=sys.stderr)  # fmt: skip
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover
