@@ -82,6 +82,10 @@ class SketchConfig:
             frame-wise baseline.
         reanchor_until: fraction of the main steps after which strokes are left in place.
         reanchor_fraction: at most this share of the strokes moves each time.
+        visibility: fade each stroke out in the frames where it draws no contour (farther than
+            ``visibility_threshold`` pixels on average), smoothed over a few frames
+            (:func:`~vecsketch.visibility.stroke_visibility`): the widths carry it.
+        visibility_threshold: see ``visibility``.
         frame_wise: the per-frame baseline (no atlas, independent init, no temporal terms).
         mask_targets: with masks, compare against frames whitened outside the mask (the paper's
             preprocessing: only the object is sketched).
@@ -94,7 +98,9 @@ class SketchConfig:
         w_region: ink off the object (:class:`~vecsketch.losses.ObjectRegionLoss`), per pixel
             beyond ``region_margin``; uses the masks, else the atlas alpha.
         region_margin: pixels past the object's silhouette that are free.
-        w_shape: the stroke-shape prior (:class:`~vecsketch.losses.StrokeShapeLoss`).
+        w_shape: the stroke-shape prior (:class:`~vecsketch.losses.StrokeShapeLoss`): bending,
+            and length beyond ``max_length_factor`` times the initial stroke length, per pixel.
+        max_length_factor: see ``w_shape``.
         flow_method: optical flow for the motion term and the tracking ("dis" | "farneback").
     Semantic loss:
         clip_weights: CLIP weights file for the semantic loss; None looks in
@@ -126,7 +132,8 @@ class SketchConfig:
     w_motion: float = 0.05
     w_region: float = 0.05
     region_margin: float = 2.0
-    w_shape: float = 0.0
+    w_shape: float = 0.05
+    max_length_factor: float = 2.5
     lr: float = 1.0
     lr_final: float = 0.1
     frames_per_step: int | None = 4
@@ -139,6 +146,8 @@ class SketchConfig:
     reanchor_every: int = 50
     reanchor_until: float = 0.7
     reanchor_fraction: float = 0.2
+    visibility: bool = True
+    visibility_threshold: float = 3.0
     flow_method: str = "dis"
     frame_wise: bool = False
     mask_targets: bool = True
@@ -162,9 +171,11 @@ class SketchConfig:
         for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
             if getattr(self, name) is not None:
                 require_positive_int(name, getattr(self, name))
-        for name in ("width", "lr", "lr_final", "gamma", "init_step", "temperature", "stroke_length"):
+        for name in ("width", "lr", "lr_final", "gamma", "init_step", "temperature", "stroke_length",
+                     "max_length_factor"):  # fmt: skip
             _require_number(name, getattr(self, name), positive=True)
-        for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin"):
+        for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin",
+                     "visibility_threshold"):  # fmt: skip
             _require_number(name, getattr(self, name), positive=False)
         if self.w_semantic is not None:
             _require_number("w_semantic", self.w_semantic, positive=False)
@@ -489,7 +500,10 @@ class VideoSketcher:
         if c.w_region > 0 and region is not None:
             terms["region"] = (ObjectRegionLoss(region, margin=c.region_margin), c.w_region)
         if c.w_shape > 0:
-            terms["shape"] = (StrokeShapeLoss(), c.w_shape)
+            # strokes may bend, but not grow past a few times their initial length
+            h, w = clip.height, clip.width
+            start = c.stroke_length * max(h, w) if c.init == "contours" else 6 * c.init_step * max(h, w)
+            terms["shape"] = (StrokeShapeLoss(max_length=c.max_length_factor * start), c.w_shape)
         for name, (loss, weight) in self.extra_losses.items():
             if weight:
                 terms[name] = (loss, float(weight))
@@ -607,9 +621,13 @@ class VideoSketcher:
         if state.get("optimizer") is not None:
             opt.load_state_dict(state["optimizer"])
 
+        contours = None
+        wants_reanchor = motion is not None and c.reanchor_every > 0 and c.reanchor_fraction > 0
+        if wants_reanchor or c.visibility:
+            contours = _Contours(targets, masks)
         reanchor = None
-        if motion is not None and c.reanchor_every > 0 and c.reanchor_fraction > 0:
-            reanchor = _Reanchor(c, targets, masks, motion, widths, colors, group)
+        if wants_reanchor:
+            reanchor = _Reanchor(c, contours, motion, widths, colors, group)
         frame_terms = {k: v for k, v in terms.items() if _needs_images(v[0])}
         point_terms = {k: v for k, v in terms.items() if not _needs_images(v[0])}
         run = _Step(
@@ -641,13 +659,20 @@ class VideoSketcher:
             raise
         if ckpt_path is not None:
             save_checkpoint(ckpt_path, state)
+        shown = widths
+        if c.visibility:
+            from vecsketch.visibility import stroke_visibility
+
+            vis = stroke_visibility(points.detach(), contours.distance,
+                                    threshold=c.visibility_threshold)  # fmt: skip
+            shown = widths * vis
         self.timings["total_seconds"] = time.perf_counter() - t_start
         meta = dict(config=c.to_dict(), history=self.history, timings=dict(self.timings),
                     source=clip.source, losses=state["losses"],
                     reanchored=[] if reanchor is None else reanchor.log,
                     semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
         return SketchVideo(
-            points.detach().cpu(), widths.cpu(), colors.cpu(), H, W, float(clip.fps), meta
+            points.detach().cpu(), shown.cpu(), colors.cpu(), H, W, float(clip.fps), meta
         )
 
     def _check_resumable(self, state: dict, path: Path, shape: tuple[int, int, int]) -> None:
@@ -740,19 +765,26 @@ class VideoSketcher:
             bar.close()
 
 
-class _Reanchor:
-    """The re-anchoring of the main phase (:func:`~vecsketch.init.reanchor_strokes`): contour
-    maps and their distance fields are computed once; the sketch's ink is rendered when due."""
+class _Contours:
+    """The targets' contour maps and their distance fields, computed once per fit."""
 
-    def __init__(self, config, targets, masks, motion, widths, colors, group) -> None:
+    def __init__(self, targets: torch.Tensor, masks: torch.Tensor | None) -> None:
         from vecsketch.losses.region import distance_to_region
         from vecsketch.losses.structure import contour_map
 
+        self.maps = contour_map(targets, masks)
+        self.distance = distance_to_region(self.maps > 0.5).to(targets.device)
+
+
+class _Reanchor:
+    """The re-anchoring of the main phase (:func:`~vecsketch.init.reanchor_strokes`); the
+    sketch's ink is rendered when it is due."""
+
+    def __init__(self, config, contours, motion, widths, colors, group) -> None:
         self.config, self.group = config, group
         self.motion, self.widths, self.colors = motion, widths, colors
-        self.contours = contour_map(targets, masks)
-        self.distance = distance_to_region(self.contours > 0.5).to(targets.device)
-        self.size = targets.shape[-2:]
+        self.contours, self.distance = contours.maps, contours.distance
+        self.size = contours.maps.shape[-2:]
         self.log: list[dict[str, Any]] = []
 
     def due(self, step: int, total: int) -> bool:

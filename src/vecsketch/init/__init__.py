@@ -12,10 +12,13 @@ from vecsketch.init.reanchor import reanchor_strokes, stroke_usefulness, uncover
 from vecsketch.init.saliency import clip_saliency, fallback_saliency
 from vecsketch.init.sampling import sample_points, sampling_probabilities
 from vecsketch.init.strokes import (
+    INIT_KINDS,
+    contour_tangents,
     cross_frame_init,
     framewise_init,
     random_walk_strokes,
     stroke_probability,
+    tangent_strokes,
 )
 from vecsketch.init.tracking import track_strokes
 from vecsketch.init.warmup import warmup
@@ -30,6 +33,9 @@ __all__ = [
     "sample_points",
     "sampling_probabilities",
     "random_walk_strokes",
+    "tangent_strokes",
+    "contour_tangents",
+    "INIT_KINDS",
     "stroke_probability",
     "cross_frame_init",
     "framewise_init",

@@ -116,7 +116,8 @@ def contour_map(
                 sel &= region[i]
             if not sel.any():
                 continue
-            high = max(float(np.quantile(mag[sel], quantile)), 8.0)
+            # below the strongest edge: on clean step edges every edge pixel has the maximum
+            high = max(min(float(np.quantile(mag[sel], quantile)), 0.75 * float(mag.max())), 8.0)
             edges = cv2.Canny(g, low_ratio * high, high, L2gradient=True) > 0
             out[i] = edges if region is None else edges & region[i]
         result = torch.from_numpy(out)[:, None].to(x.device)

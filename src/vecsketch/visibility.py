@@ -1,0 +1,96 @@
+"""Per-stroke visibility: a stroke fades out in the frames where it draws no contour.
+
+The same N strokes live in every frame, but an object that turns shows different contours over
+time: a stroke that outlines the near flank early on lies inside the body once the dog has
+turned, where a person would not draw it. Rather than keep such a stroke on paper (a mark in
+the middle of the body) or tear it across the body to the nearest contour (it would flicker),
+its width fades to zero in those frames and back where it draws a contour again.
+
+With ``d_n^t`` the mean distance (pixels) of stroke n's samples to the nearest contour in frame
+t (contour maps from :func:`~vecsketch.losses.contour_map`)::
+
+    a_n^t = clamp((threshold + softness - d_n^t) / (2 softness), 0, 1)    (1 on a contour, 0 far)
+    v_n^t = (G_sigma * a_n)(t)                                             (smoothed along time)
+
+and the widths become ``w_n^t v_n^t``. Smoothing over ``sigma`` frames turns a stroke's
+disappearance into a fade over a few frames instead of a blink. Strokes keep their positions, so
+their identity and their motion are untouched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from vecsketch._checks import describe, require_float, require_shape, require_tensor
+from vecsketch.imaging import gaussian_kernel1d
+
+__all__ = ["contour_distance", "stroke_visibility"]
+
+
+def contour_distance(points: torch.Tensor, distance: torch.Tensor, *, samples: int = 8) -> torch.Tensor:
+    """Mean distance (pixels) of each stroke's samples to the nearest contour, per frame.
+
+    Args:
+        points: (T, N, 4, 2) control points, pixels.
+        distance: (T, 1, H, W) distance field of the contours (0 on them).
+        samples: samples per stroke, ends included (>= 2).
+    Returns:
+        (T, N) in points' dtype (no gradient).
+    """
+    from vecsketch.bezier import evaluate
+    from vecsketch.flow import sample_bilinear
+
+    points = require_float("points", require_tensor("points", points))
+    require_shape("points", points, (None, None, 4, 2), "(T, N, 4, 2)")
+    t_count, n = points.shape[:2]
+    require_shape("distance", distance, (t_count, 1, None, None), f"({t_count}, 1, H, W)")
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
+        raise ValueError(f"samples must be an int >= 2, got {describe(samples)}")
+    s = torch.linspace(0, 1, samples, dtype=points.dtype, device=points.device)
+    with torch.no_grad():
+        xy = evaluate(points.detach(), s).reshape(t_count, -1, 2)
+        d = sample_bilinear(distance.to(points.dtype), xy)[..., 0]
+    return d.reshape(t_count, n, samples).mean(-1)
+
+
+def stroke_visibility(
+    points: torch.Tensor,
+    distance: torch.Tensor,
+    *,
+    threshold: float = 3.0,
+    softness: float = 1.0,
+    sigma: float = 2.0,
+) -> torch.Tensor:
+    """Visibility in [0, 1] of every stroke in every frame (module docstring).
+
+    Args:
+        points: (T, N, 4, 2) control points, pixels.
+        distance: (T, 1, H, W) distance field of the contours.
+        threshold: mean distance (pixels) at which a stroke is half visible.
+        softness: half-width of the fade in pixels of distance (> 0).
+        sigma: temporal smoothing in frames (0: none).
+    Returns:
+        (T, N) in [0, 1], points' dtype (no gradient). Multiply the widths by it.
+    """
+    for name, v, positive in (("threshold", threshold, False), ("softness", softness, True),
+                              ("sigma", sigma, False)):  # fmt: skip
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or (v <= 0 if positive else v < 0):
+            raise ValueError(f"{name} must be a number {'> 0' if positive else '>= 0'}, got {v!r}")
+    d = contour_distance(points, distance)
+    a = ((threshold + softness - d) / (2.0 * softness)).clamp(0.0, 1.0)
+    if sigma > 0 and a.shape[0] > 1:
+        k = gaussian_kernel1d(sigma, dtype=a.dtype, device=a.device)
+        r = (k.numel() - 1) // 2
+        x = _pad_edge(a.t()[:, None], r)  # (N, 1, T + 2r): each stroke along time
+        a = torch.nn.functional.conv1d(x, k.view(1, 1, -1))[:, 0].t()
+    return a.clamp(0.0, 1.0)
+
+
+def _pad_edge(x: torch.Tensor, r: int) -> torch.Tensor:
+    """Replicate the first and last values r times (any r, also longer than the sequence)."""
+    left = x[..., :1].expand(*x.shape[:-1], r)
+    right = x[..., -1:].expand(*x.shape[:-1], r)
+    return torch.cat([left, x, right], -1)
