@@ -11,6 +11,7 @@ CPU; checkpoints hold the model, the optimiser, the sampler's RNG state and the 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import time
@@ -26,6 +27,15 @@ from vecsketch.atlas.colour import BACKGROUND, FOREGROUND
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.model import LayeredAtlas
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.distributed import (
+    all_gather_int64,
+    all_reduce_gradients,
+    all_reduce_sum,
+    broadcast_module,
+    broadcast_tensors,
+    rank_world,
+    resolve_process_group,
+)
 from vecsketch.flow import FlowField, compute_flow
 from vecsketch.interrupt import InterruptFlag
 from vecsketch.video import Clip
@@ -115,11 +125,20 @@ def _make_optimizer(atlas: LayeredAtlas, cfg: AtlasConfig) -> torch.optim.Adam:
 
 
 class _Trainer:
-    def __init__(self, atlas: LayeredAtlas, data: _Data, cfg: AtlasConfig, gen: torch.Generator):
+    def __init__(
+        self,
+        atlas: LayeredAtlas,
+        data: _Data,
+        cfg: AtlasConfig,
+        gen: torch.Generator,
+        group: Any = None,
+    ):
         self.atlas, self.data, self.cfg, self.gen = atlas, data, cfg, gen
         p = next(atlas.parameters())
         self.dtype, self.device = p.dtype, p.device
         self.norm = atlas.norm
+        self.group = group
+        self.rank, self.world = rank_world(group)
 
     # -------------------------------------------------------------- sampling
     def _randint(self, hi: int, n: int) -> torch.Tensor:
@@ -147,21 +166,56 @@ class _Trainer:
         xy = torch.stack((j, i), -1).to(self.dtype) + 0.5
         return xy, t.to(self.dtype)
 
+    def patches_per_step(self) -> int:
+        return max(1, self.cfg.samples // 4)
+
+    def _count(self, c: int) -> int | None:
+        """The global normaliser of a mean over ``c`` values when this process holds a share of
+        them (None in one process: the plain mean, bit for bit the one-process numbers)."""
+        return None if self.world == 1 else c
+
+    def _ratios(
+        self, sums: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    ) -> dict[str, torch.Tensor]:
+        """Weighted means sum(w d) / max(sum(w), 1) from this process's (numerator, weight) sums;
+        distributed, the global sums come from one all-reduce of the detached scalars."""
+        if self.world == 1:
+            return {k: L.weighted_mean(num, den) for k, (num, den) in sums.items()}
+        names = list(sums)
+        totals = torch.stack([x.detach() for k in names for x in sums[k]])
+        all_reduce_sum([totals], self.group)
+        return {
+            k: L.ratio_share(*sums[k], totals[2 * i], totals[2 * i + 1])
+            for i, k in enumerate(names)
+        }
+
     # -------------------------------------------------------------- one step
     def losses(self, step: int) -> dict[str, torch.Tensor]:
+        """The step's loss terms. Every process draws the same full batch of ``N`` patches (the
+        generator advances as in one process) and evaluates its own contiguous slice; each term
+        is then this process's share, and the shares sum to the one-process term."""
         d, cfg, atlas = self.data, self.cfg, self.atlas
-        n = max(1, cfg.samples // 4)
-        a = self._anchors(n)
+        n_all = self.patches_per_step()
+        a = self._anchors(n_all)
+        use_flow = d.has_flow and (cfg.flow_weight > 0 or cfg.alpha_flow_weight > 0)
+        if use_flow:
+            coin = torch.rand(n_all, generator=self.gen).to(self.device)
+        lo, hi = self.rank * n_all // self.world, (self.rank + 1) * n_all // self.world
+        if self.world > 1:
+            a = a[lo:hi]
+            if use_flow:
+                coin = coin[lo:hi]
+        n = hi - lo  # this process's patches
+        cnt = self._count
         patch = torch.stack((a, a + 1, a + d.w, a + d.w + 1), 1)  # (n, 4): 00, 01, 10, 11
         xy, t = self._coords(patch.reshape(-1))
         pts = [self.norm.xyt(xy, t)]
         xy_a, t_a = xy.view(n, 4, 2)[:, 0], t.view(n, 4)[:, 0]
 
-        use_flow = d.has_flow and (cfg.flow_weight > 0 or cfg.alpha_flow_weight > 0)
         if use_flow:
             # Follow the forward or the backward flow (chosen at random, the other one where the
             # first does not exist), weighted by its consistency mask.
-            pick_fwd = torch.rand(n, generator=self.gen).to(self.device) < 0.5
+            pick_fwd = coin < 0.5
             pick_fwd = torch.where(t_a >= d.t - 1, torch.zeros_like(pick_fwd), pick_fwd)
             pick_fwd = torch.where(t_a <= 0, torch.ones_like(pick_fwd), pick_fwd)
             flow = torch.where(pick_fwd[:, None], d.fwd[a], d.bwd[a])
@@ -193,7 +247,7 @@ class _Trainer:
         rgb = alpha * rgb_f + (1 - alpha) * rgb_b
         target = d.rgb[patch.reshape(-1)]
         out: dict[str, torch.Tensor] = {}
-        out["rgb"] = L.rgb_loss(rgb, target)
+        out["rgb"] = L.rgb_loss(rgb, target, cnt(4 * n_all))
         if cfg.gradient_weight > 0:
             pr, gt = rgb.view(n, 4, 3), target.view(n, 4, 3)
             pd = torch.stack(
@@ -214,36 +268,43 @@ class _Trainer:
                 ),
                 1,
             )
-            out["gradient"] = 2.0 * L.gradient_loss(pd, gd)  # x and y terms, as NLA sums them
+            # x and y terms, as NLA sums them
+            out["gradient"] = 2.0 * L.gradient_loss(pd, gd, cnt(4 * n_all))
         a_w = alpha.detach() if cfg.detach_alpha_weights else alpha
         if cfg.sparsity_weight > 0:
-            out["sparsity"] = L.sparsity_loss(rgb_f, a_w)
+            out["sparsity"] = L.sparsity_loss(rgb_f, a_w, cnt(4 * n_all))
         upp = self.norm.uv_per_pixel
         if cfg.rigidity_weight > 0:
             for name, uv in (("rigidity_fg", uv_f), ("rigidity_bg", uv_b)):
                 q = uv[:m].view(n, 4, 2)
-                out[name] = L.rigidity_loss(L.jacobian(q[:, 0], q[:, 1], q[:, 2], 1.0, 1.0, upp))
+                jac = L.jacobian(q[:, 0], q[:, 1], q[:, 2], 1.0, 1.0, upp)
+                out[name] = L.rigidity_loss(jac, count=cnt(n_all))
         if use_flow:
             a_p = a_w.view(n, 4)[:, 0]
             fq_f, fq_b = uv_f[m : m + n], uv_b[m : m + n]
             p_f, p_b = uv_f[:m].view(n, 4, 2)[:, 0], uv_b[:m].view(n, 4, 2)[:, 0]
+            sums = {}
             if cfg.flow_weight > 0:
-                out["flow_fg"] = L.flow_loss(p_f, fq_f, valid * a_p, upp)
-                out["flow_bg"] = L.flow_loss(p_b, fq_b, valid * (1 - a_p), upp)
+                sums["flow_fg"] = L.flow_loss_sums(p_f, fq_f, valid * a_p, upp)
+                sums["flow_bg"] = L.flow_loss_sums(p_b, fq_b, valid * (1 - a_p), upp)
             if cfg.alpha_flow_weight > 0:
-                out["alpha_flow"] = L.alpha_flow_loss(alpha.view(n, 4)[:, 0], alpha_all[m:], valid)
+                a_q = alpha_all[m:]
+                sums["alpha_flow"] = L.alpha_flow_loss_sums(alpha.view(n, 4)[:, 0], a_q, valid)
+            out.update(self._ratios(sums))
         if glob:
             s = m + (n if use_flow else 0)
             for name, uv in (("global_rigidity_fg", uv_f), ("global_rigidity_bg", uv_b)):
                 p0 = uv[:m].view(n, 4, 2)[:, 0]
                 jac = L.jacobian(p0, uv[s : s + n], uv[s + n : s + 2 * n], hx, hy, upp)
-                out[name] = L.rigidity_loss(jac)
+                out[name] = L.rigidity_loss(jac, count=cnt(n_all))
         if cfg.residual_weight > 0 and res_f is not None:
             out["residual"] = (
-                (res_f[:m] ** 2).sum(-1).mean() + (res_b[:m] ** 2).sum(-1).mean()
+                L.sample_mean((res_f[:m] ** 2).sum(-1), cnt(4 * n_all))
+                + L.sample_mean((res_b[:m] ** 2).sum(-1), cnt(4 * n_all))
             ) / (upp * upp)
         if step < cfg.bootstrap_steps and d.mask is not None and cfg.bootstrap_weight > 0:
-            out["bootstrap"] = L.bootstrap_loss(alpha, d.mask[patch.reshape(-1)])
+            mask = d.mask[patch.reshape(-1)]
+            out["bootstrap"] = L.bootstrap_loss(alpha, mask, cnt(4 * n_all))
         return out
 
     def weight(self, name: str) -> float:
@@ -299,6 +360,7 @@ def fit_atlas(
     device: torch.device | str | None = None,
     callback: Callable[[int, dict[str, float], LayeredAtlas], None] | None = None,
     log_every: int = 50,
+    process_group: Any = "auto",
 ) -> LayeredAtlas:
     """Train a layered neural atlas on ``clip``.
 
@@ -311,23 +373,36 @@ def fit_atlas(
             ``config.max_seconds``). Whichever of steps / seconds ends first stops training
             after a finished step. Learning rates decay with the larger of the two progress
             fractions, so time-limited runs are reproducible only up to where the clock enters.
-        progress: show a tqdm bar with the loss and the batch PSNR.
+            Distributed, rank 0's clock decides for every process.
+        progress: show a tqdm bar with the loss and the batch PSNR (on rank 0 only).
         checkpoint_dir: write ``atlas_train.pt`` there every ``config.checkpoint_every`` steps,
-            at the end and on KeyboardInterrupt (then re-raised).
-        resume: continue from the checkpoint in ``checkpoint_dir`` (same clip and settings;
-            only the budget may change); starts fresh when there is none.
-        flow: a precomputed :class:`~vecsketch.flow.FlowField`; default: computed (cached).
+            at the end and on KeyboardInterrupt (then re-raised). Distributed, rank 0 writes
+            and every process reads it on resume (a folder that all of them see).
+        resume: continue from the checkpoint in ``checkpoint_dir`` (same clip and settings,
+            same number of processes; only the budget may change); starts fresh when there is
+            none.
+        flow: a precomputed :class:`~vecsketch.flow.FlowField`; default: computed (cached; on
+            rank 0 only, and sent to the other processes, when distributed).
         dtype: float32 or float64 parameters.
         device: where to train; default: the clip's device. The clip must already be there.
         callback: called as ``callback(step, logs, atlas)`` after every step (logs: the loss
             terms, ``loss``, the batch ``psnr`` and the training ``seconds`` so far); its time is
             not counted towards ``max_seconds``. The atlas is in train mode: switch to eval and
-            back if you evaluate it.
+            back if you evaluate it. Distributed, it runs on every process (the logs are the
+            whole step's); a KeyboardInterrupt from it on any process stops all of them at that
+            step.
         log_every: record the loss terms in ``atlas.info["history"]`` every this many steps.
+        process_group: data-parallel training over ``torch.distributed``
+            (:mod:`vecsketch.distributed`): ``"auto"`` uses the default group when it is
+            initialised with more than one process, None trains in this process alone, or pass
+            a ProcessGroup. Every process must call ``fit_atlas`` with the same clip and
+            settings; each evaluates a slice of every step's samples and the gradients are
+            summed, so the result equals a one-process run to float rounding.
 
     Returns:
-        the trained :class:`LayeredAtlas` in eval mode; ``atlas.info`` holds the number of
-        steps, the training seconds, the stop reason and the loss history.
+        the trained :class:`LayeredAtlas` in eval mode (identical on every process);
+        ``atlas.info`` holds the number of steps, the training seconds, the stop reason and the
+        loss history.
     """
     if not isinstance(clip, Clip):
         raise TypeError(f"clip must be a vecsketch.video.Clip, got {type(clip).__name__}")
@@ -353,10 +428,21 @@ def fit_atlas(
     if resume and checkpoint_dir is None:
         raise ValueError("resume=True needs checkpoint_dir")
     ckpt_path = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    group = resolve_process_group(process_group)
+    rank, world = rank_world(group)
+    fingerprint = clip_fingerprint(clip)
+    if world > 1:
+        # First, before any other collective: the processes must agree on what they train.
+        _check_same_run(group, dev, fingerprint, cfg, dtype, flow, resume, ckpt_path)
+        if max(1, cfg.samples // 4) < world:
+            raise ValueError(
+                f"config.samples={cfg.samples} gives {max(1, cfg.samples // 4)} patches per "
+                f"step, fewer than the {world} processes of process_group; expected samples >= "
+                f"{4 * world}"
+            )
 
     if flow is None and len(clip) > 1 and (cfg.flow_weight > 0 or cfg.alpha_flow_weight > 0):
-        flow = compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
-    fingerprint = clip_fingerprint(clip)
+        flow = _flow_from_main(clip, cfg, group, rank, dev)
 
     with torch.random.fork_rng(
         devices=[]
@@ -365,26 +451,27 @@ def fit_atlas(
         atlas = LayeredAtlas(cfg, clip.height, clip.width, len(clip)).to(device=dev, dtype=dtype)
     gen = torch.Generator().manual_seed(cfg.seed)
     data = _Data(clip, flow, dtype, dev)
-    trainer = _Trainer(atlas, data, cfg, gen)
+    trainer = _Trainer(atlas, data, cfg, gen, group)
     opt = _make_optimizer(atlas, cfg)
     step, elapsed = 0, 0.0
     history: list[dict[str, float]] = []
 
-    state = None
-    if resume and ckpt_path is not None and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path, map_location="cpu")
-        if state.get("format") != TRAIN_FORMAT:
-            raise ValueError(f"{ckpt_path} is not an atlas training checkpoint")
-        if state["fingerprint"] != fingerprint:
+    found = resume and ckpt_path is not None and ckpt_path.is_file()
+    if world > 1:
+        seen = [bool(r[0]) for r in all_gather_int64([found], group, device=dev)]
+        if len(set(seen)) > 1:
             raise ValueError(
-                f"{ckpt_path} was trained on a different clip (fingerprint "
-                f"{state['fingerprint']} != {fingerprint})"
+                f"{ckpt_path} exists for ranks {[r for r, s in enumerate(seen) if s]} but not for "
+                f"ranks {[r for r, s in enumerate(seen) if not s]}: every process must see the "
+                "same checkpoint_dir"
             )
-        old = AtlasConfig.from_dict(state["atlas"]["config"]).to_dict()
-        new = cfg.to_dict()
-        diff = sorted(k for k in new if new[k] != old[k] and k not in _RESUMABLE_CHANGES)
-        if diff:
-            raise ValueError(f"{ckpt_path} was trained with different settings: {diff}")
+    if found:
+        error = None
+        try:
+            state = _read_checkpoint(ckpt_path, fingerprint, cfg, world)
+        except Exception as exc:  # raised on every process below, so that none waits
+            error = exc
+        _raise_everywhere(error, group, dev, "reading the checkpoint")
         atlas.load_state_dict(state["atlas"]["model"])
         opt.load_state_dict(state["optimizer"])
         for g, base in zip(opt.param_groups, state["base_lrs"], strict=True):
@@ -399,32 +486,51 @@ def fit_atlas(
         if cfg.affine_init == "flow" and flow is not None:
             _init_affine_from_flow(atlas, flow, clip.masks, clip.frames)
         elapsed += time.perf_counter() - t0
+        if world > 1:
+            # Every process built the same atlas from the same seed; rank 0's copy is sent
+            # anyway so that nondeterministic kernels (GPU) cannot leave them apart.
+            broadcast_module(atlas, group)
+            elapsed = _sync_step(group, rank, dev, elapsed, False, False)[0]
 
-    def save(reason: str) -> None:
+    def save(reason: str, *, together: bool = True) -> None:
+        # together: every process calls save at this point (rank 0's failure is then raised
+        # on all of them); False after an interrupt that may have left them out of step.
         if ckpt_path is None:
             return
         atlas.info = _info(cfg, step, elapsed, reason, history, fingerprint)
-        save_checkpoint(
-            ckpt_path,
-            {
-                "format": TRAIN_FORMAT,
-                "atlas": atlas.state(),
-                "optimizer": opt.state_dict(),
-                "base_lrs": [g["base_lr"] for g in opt.param_groups],
-                "generator": gen.get_state(),
-                "step": step,
-                "elapsed": elapsed,
-                "fingerprint": fingerprint,
-                "history": history,
-            },
-        )
+        error = None
+        if rank == 0:
+            try:
+                save_checkpoint(
+                    ckpt_path,
+                    {
+                        "format": TRAIN_FORMAT,
+                        "atlas": atlas.state(),
+                        "optimizer": opt.state_dict(),
+                        "base_lrs": [g["base_lr"] for g in opt.param_groups],
+                        "generator": gen.get_state(),
+                        "step": step,
+                        "elapsed": elapsed,
+                        "fingerprint": fingerprint,
+                        "history": history,
+                        "world_size": world,
+                    },
+                )
+            except Exception as exc:
+                error = exc
+        if together:
+            _raise_everywhere(error, group, dev, "writing the checkpoint")
+        elif error is not None:
+            raise error
 
     bar = None
-    if progress:
+    if progress and rank == 0:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=cfg.steps, initial=step, desc="atlas", unit="step", dynamic_ncols=True)
     reason = "steps"
+    agreed = False
+    params = list(atlas.parameters())
     atlas.train()
     try:
         with InterruptFlag() as flag:
@@ -444,6 +550,13 @@ def fit_atlas(
                 total = sum(trainer.weight(k) * v for k, v in parts.items())
                 opt.zero_grad(set_to_none=True)
                 total.backward()
+                if world > 1:
+                    # Each process holds its share of every term: one collective sums the
+                    # gradients and the loss values.
+                    values = torch.stack([v.detach() for v in parts.values()] + [total.detach()])
+                    all_reduce_gradients(params, group, extra=[values])
+                    parts = dict(zip(parts, values[:-1], strict=True))
+                    total = values[-1]
                 opt.step()
                 step += 1
                 elapsed = base_elapsed + (time.perf_counter() - t_start)
@@ -461,15 +574,41 @@ def fit_atlas(
                         bar.set_postfix(loss=f"{logs['loss']:.3g}", psnr=f"{logs['psnr']:.1f}")
                 # Callbacks and checkpoint writes do not count towards the time budget.
                 t_pause = time.perf_counter()
-                if callback is not None:
-                    callback(step, logs, atlas)
+                stop = False
+                if world == 1:
+                    if callback is not None:
+                        callback(step, logs, atlas)
+                    stop = flag.hit
+                else:
+                    failed = None
+                    if callback is not None:
+                        try:
+                            callback(step, logs, atlas)
+                        except KeyboardInterrupt:
+                            stop = True
+                        except Exception as exc:
+                            failed = exc
+                    # Rank 0's clock, and a stop or a failure on any process, for everyone:
+                    # all processes leave the loop after the same step.
+                    elapsed, stop, any_failed = _sync_step(
+                        group, rank, dev, elapsed, stop or flag.hit, failed is not None
+                    )
+                    if any_failed:
+                        if failed is not None:
+                            raise failed
+                        raise RuntimeError(f"the callback failed on another process at step {step}")
                 if ckpt_path is not None and step % cfg.checkpoint_every == 0:
                     save("checkpoint")
                 t_start += time.perf_counter() - t_pause
-                if flag.hit:
+                # Distributed, only the agreed flag counts: a signal that arrives after the
+                # exchange is seen by the next step's.
+                if stop:
+                    agreed = True
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
-        save("interrupted")
+        # A stop agreed at the end of a step (or any stop in one process) leaves every process
+        # at the same point; a second signal may have hit one of them inside a collective.
+        save("interrupted", together=world == 1 or agreed)
         if bar is not None:
             bar.close()
         raise
@@ -478,6 +617,116 @@ def fit_atlas(
     save(reason)
     atlas.info = _info(cfg, step, elapsed, reason, history, fingerprint)
     return atlas.eval()
+
+
+def _read_checkpoint(path: Path, fingerprint: str, cfg: AtlasConfig, world: int) -> dict[str, Any]:
+    state = load_checkpoint(path, map_location="cpu")
+    if state.get("format") != TRAIN_FORMAT:
+        raise ValueError(f"{path} is not an atlas training checkpoint")
+    if state["fingerprint"] != fingerprint:
+        raise ValueError(
+            f"{path} was trained on a different clip (fingerprint "
+            f"{state['fingerprint']} != {fingerprint})"
+        )
+    old = AtlasConfig.from_dict(state["atlas"]["config"]).to_dict()
+    new = cfg.to_dict()
+    diff = sorted(k for k in new if new[k] != old[k] and k not in _RESUMABLE_CHANGES)
+    if diff:
+        raise ValueError(f"{path} was trained with different settings: {diff}")
+    saved_world = int(state.get("world_size", 1))
+    if saved_world != world:
+        raise ValueError(
+            f"{path} was written by a run over {saved_world} process(es) but this run has "
+            f"{world}; resume it with {saved_world} process(es)"
+        )
+    return state
+
+
+def _raise_everywhere(error: BaseException | None, group: Any, device: torch.device, what: str):
+    """Raise ``error`` here and a RuntimeError on every other process of ``group`` (so that none
+    of them goes on to wait in a collective the failed one never joins)."""
+    if group is not None:
+        rows = all_gather_int64([error is not None], group, device=device)
+        failed = [r for r, (e,) in enumerate(rows) if e]
+        if error is None and failed:
+            raise RuntimeError(f"{what} failed on rank(s) {failed}; see their error")
+    if error is not None:
+        raise error
+
+
+def _sync_step(
+    group: Any, rank: int, device: torch.device, elapsed: float, stop: bool, failed: bool
+) -> tuple[float, bool, bool]:
+    """Rank 0's ``elapsed``, whether any process asked to stop, whether any failed."""
+    v = torch.tensor(
+        [elapsed if rank == 0 else 0.0, float(stop), float(failed)],
+        dtype=torch.float64,
+        device=device,
+    )
+    all_reduce_sum([v], group)
+    e, s, f = v.tolist()
+    return e, s > 0, f > 0
+
+
+def _flow_from_main(clip: Clip, cfg: AtlasConfig, group: Any, rank: int, device) -> FlowField:
+    """The clip's optical flow; distributed, computed (and cached) on rank 0 alone, and sent to
+    the others, so that every process trains on the same flow and one writes the cache."""
+    if group is None:
+        return compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
+    error, flow = None, None
+    if rank == 0:
+        try:
+            flow = compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
+        except Exception as exc:
+            error = exc
+    _raise_everywhere(error, group, device, "computing the optical flow")
+    t, h, w = len(clip) - 1, clip.height, clip.width
+    if flow is None:
+        flow = FlowField(
+            torch.zeros(t, 2, h, w),
+            torch.zeros(t, 2, h, w),
+            torch.zeros(t, 1, h, w, dtype=torch.bool),
+            torch.zeros(t, 1, h, w, dtype=torch.bool),
+        )
+    parts = [flow.forward, flow.backward, flow.forward_mask, flow.backward_mask]
+    wire = [x.to(device) for x in parts]  # the backend's device (NCCL: CUDA)
+    broadcast_tensors(wire, group)
+    return FlowField(*(x.cpu() for x in wire))
+
+
+def _digest63(*chunks: bytes) -> int:
+    h = hashlib.sha256()
+    for c in chunks:
+        h.update(c)
+    return int(h.hexdigest()[:15], 16)  # fits an int64
+
+
+def _check_same_run(group, device, fingerprint, cfg, dtype, flow, resume, ckpt_path) -> None:
+    """Every process of a distributed run must train the same clip with the same settings
+    (otherwise the summed gradients mean nothing): compare digests before the first step."""
+    flow_digest = 0
+    if flow is not None:
+        flow_digest = _digest63(
+            *(
+                x.detach().cpu().contiguous().numpy().tobytes()
+                for x in (flow.forward, flow.backward, flow.forward_mask, flow.backward_mask)
+            )
+        )
+    mine = {
+        "clip": int(fingerprint[:15], 16),
+        "config": _digest63(json.dumps(cfg.to_dict(), sort_keys=True, default=str).encode()),
+        "dtype": 64 if dtype == torch.float64 else 32,
+        "flow": flow_digest,
+        "resume": int(bool(resume)),
+        "checkpoint_dir": int(ckpt_path is not None),
+    }
+    rows = all_gather_int64(list(mine.values()), group, device=device)
+    differ = [k for i, k in enumerate(mine) if len({r[i] for r in rows}) > 1]
+    if differ:
+        raise ValueError(
+            f"the processes of process_group called fit_atlas with different {differ}; every "
+            "process must pass the same clip, flow, settings, dtype, resume and checkpoint_dir"
+        )
 
 
 @torch.no_grad()
