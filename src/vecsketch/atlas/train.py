@@ -725,7 +725,8 @@ def _check_same_run(group, device, fingerprint, cfg, dtype, flow, resume, ckpt_p
     if differ:
         raise ValueError(
             f"the processes of process_group called fit_atlas with different {differ}; every "
-            "process must pass the same clip, flow, settings, dtype, resume and checkpoint_dir"
+            "process must pass the same clip, flow, settings, dtype, resume and checkpoint_dir "
+            "(or process_group=None to train each process alone)"
         )
 
 
