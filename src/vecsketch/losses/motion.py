@@ -8,8 +8,10 @@ where the atlas is smooth, and the forward-backward check says where it cannot b
 (occlusions, disocclusions, motion blur). :class:`MotionConsistencyLoss` is the chain of flow
 steps as a loss, beside the atlas term::
 
-    L = sum_t sum_{n,k}  v_t(p) |p^{t+1} - sg[p^t + F_t(p^t)]|_1                  (forward)
-                       + u_t(p) |p^t - sg[p^{t+1} + B_t(p^{t+1})]|_1              (backward)
+    L = sum_t sum_{n,k}  v_t(p) rho(p^{t+1} - sg[p^t + F_t(p^t)])                  (forward)
+                       + u_t(p) rho(p^t - sg[p^{t+1} + B_t(p^{t+1})])              (backward)
+
+    rho(d) = sum_xy (sqrt(d^2 + eps^2) - eps)      (Charbonnier: L1 far away, quadratic near 0)
 
 with ``F_t`` the motion from frame t to t+1 read at the control point ``p^t = p^t_{n,k}``,
 ``B_t`` the motion back from t+1 to t read at ``p^{t+1}``, ``v_t`` / ``u_t`` in [0, 1] the
@@ -17,6 +19,14 @@ validity of those readings (bilinear in the forward-backward consistency mask: 0
 failed its check, e.g. where the point is occluded in the other frame) and ``sg`` a stop-gradient:
 each term pulls the point of one frame onto where the motion carries its neighbour, and no
 gradient flows through the (noisy) spatial derivative of the flow field itself.
+
+Why Charbonnier and not a plain L1 (``epsilon=0``): an L1 term's gradient keeps its full size
+however close a point is to consistent, so Adam, which scales every step to about the learning
+rate, keeps kicking consistent points by ~lr pixels in alternating directions: at the paper's
+lr = 1 px that chatter alone leaves ~0.9 px of jitter on perfectly tracked strokes. Within
+``epsilon`` of consistency the Charbonnier gradient shrinks in proportion, so consistent points
+stay put; far away it is the robust L1 (an occlusion's outliers pull no harder than 1 per
+pixel).
 
 The motion is a :class:`~vecsketch.metrics.Motion`: from optical flow
 (``motion_from_flow(compute_flow(clip), clip.masks)``: outside the object's mask the flow is
@@ -51,6 +61,7 @@ class MotionConsistencyLoss(SketchLoss):
         reduction: ``"sum"`` (as the atlas terms: the weight then scales with T and N) or
             ``"mean"`` (per valid-weighted point pair and direction).
         both_directions: add the backward term (default); False keeps the forward one only.
+        epsilon: the Charbonnier scale in pixels (0: plain L1).
 
     The fields are moved to the points' device and dtype on first use and kept there.
     """
@@ -64,9 +75,14 @@ class MotionConsistencyLoss(SketchLoss):
         masks: torch.Tensor | None = None,
         reduction: str = "sum",
         both_directions: bool = True,
+        epsilon: float = 0.5,
     ) -> None:
         super().__init__()
         from vecsketch.metrics.motion import Motion, motion_from_flow
+
+        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not epsilon >= 0:
+            raise ValueError(f"epsilon must be a number of pixels >= 0, got {epsilon!r}")
+        self.epsilon = float(epsilon)
 
         if isinstance(motion, FlowField):
             motion = motion_from_flow(motion, masks)
@@ -109,17 +125,25 @@ class MotionConsistencyLoss(SketchLoss):
         with torch.no_grad():
             target = src + sample_bilinear(fwd, src)
             weight = _validity(fwd_ok, src)
-        d = ((dst - target).abs().sum(-1) * weight).sum()
+        d = (self._rho(dst - target) * weight).sum()
         count = weight.sum()
         if self.both_directions:
             with torch.no_grad():
                 target_b = dst + sample_bilinear(bwd, dst)
                 weight_b = _validity(bwd_ok, dst)
-            d = d + ((src - target_b).abs().sum(-1) * weight_b).sum()
+            d = d + (self._rho(src - target_b) * weight_b).sum()
             count = count + weight_b.sum()
         if self.reduction == "mean":
             return d / count.clamp(min=1.0)
         return d
+
+
+    def _rho(self, diff: torch.Tensor) -> torch.Tensor:
+        """(..., 2) differences -> (...) Charbonnier (or L1) summed over x and y."""
+        if self.epsilon == 0:
+            return diff.abs().sum(-1)
+        e = self.epsilon
+        return ((diff.square() + e * e).sqrt() - e).sum(-1)
 
 
 def _validity(valid: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
