@@ -389,7 +389,7 @@ class VideoSketcher:
             return float(SemanticLoss.default_weight)
         return float(tuned)
 
-    def _train_atlas(self, clip, checkpoint_dir: Path | None, resume: bool):
+    def _train_atlas(self, clip, checkpoint_dir: Path | None, resume: bool, group: object = None):
         from vecsketch.atlas import AtlasConfig, LayeredAtlas, fit_atlas
 
         device, dtype = self._device_dtype()
@@ -407,6 +407,7 @@ class VideoSketcher:
             resume=resume,
             dtype=dtype,
             device=device,
+            process_group=group,
         )
         if path is not None and self.rank == 0:
             atlas.save(path)
@@ -539,8 +540,8 @@ class VideoSketcher:
         Ctrl-C or SIGTERM stop after the current step, save it (with a checkpoint folder) and
         raise ``KeyboardInterrupt``.
         """
+        from vecsketch.distributed import rank_world, resolve_process_group
         from vecsketch.losses import CombinedLoss, LossContext
-        from vecsketch.losses.chunked import rank_world, resolve_process_group
         from vecsketch.video import Clip
 
         if not isinstance(clip, Clip):
@@ -570,7 +571,7 @@ class VideoSketcher:
         t_start = time.perf_counter()
         if not c.frame_wise:
             if atlas is None:
-                atlas = self._train_atlas(clip, ckdir, resume)
+                atlas = self._train_atlas(clip, ckdir, resume, group)
             for p in atlas.parameters():
                 p.requires_grad_(False)
             atlas.eval()
@@ -834,19 +835,15 @@ class _StopRequest:
         import torch.distributed as dist
 
         hit = torch.tensor([1.0 if self.flag.hit else 0.0])
-        dist.all_reduce(hit, op=dist.ReduceOp.MAX, group=_torch_group(self.group))
+        dist.all_reduce(hit, op=dist.ReduceOp.MAX, group=self.group)
         return bool(hit.item() > 0)
 
 
-def _torch_group(group: object):
-    return None if isinstance(group, str) else group
-
-
 def _broadcast(group: object, x: torch.Tensor) -> torch.Tensor:
-    import torch.distributed as dist
+    from vecsketch.distributed import broadcast_tensors
 
     x = x.contiguous().clone()
-    dist.broadcast(x, src=0, group=_torch_group(group))
+    broadcast_tensors([x], group)
     return x
 
 

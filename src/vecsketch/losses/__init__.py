@@ -23,7 +23,7 @@ from vecsketch.losses.augment import (
     homography_from_points,
 )
 from vecsketch.losses.base import CombinedLoss, LossContext, SketchLoss
-from vecsketch.losses.chunked import StepResult, all_reduce_gradients, backward_step, frame_chunks
+from vecsketch.losses.chunked import StepResult, backward_step, frame_chunks
 from vecsketch.losses.motion import MotionConsistencyLoss
 from vecsketch.losses.region import ObjectRegionLoss, distance_to_region, region_from_alpha
 from vecsketch.losses.semantic import SemanticLoss, clip_normalize, semantic_loss
@@ -36,7 +36,6 @@ __all__ = [
     "CombinedLoss",
     "backward_step",
     "frame_chunks",
-    "all_reduce_gradients",
     "StepResult",
     "SemanticLoss",
     "semantic_loss",

@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 import torch
 
 from vecsketch._checks import describe, require_positive_int
+from vecsketch.distributed import all_reduce_gradients, rank_world
 from vecsketch.losses.base import CombinedLoss, LossContext
 
-__all__ = ["StepResult", "frame_chunks", "backward_step", "all_reduce_gradients"]
+__all__ = ["StepResult", "frame_chunks", "backward_step"]
 
 
 @dataclass
@@ -88,9 +89,9 @@ def backward_step(
         masks: (T, 1, H, W) bool object masks (indexed by ``frames``), or None.
         frames_per_chunk: frames per chunk (None: all K at once; over several processes, one
             chunk per process).
-        process_group: a ``torch.distributed`` process group (or ``"default"`` for the default
-            group) to share the chunks and all-reduce the gradient over; None: this process
-            does everything.
+        process_group: a ``torch.distributed`` process group, ``"default"`` or ``"auto"``
+            (:func:`vecsketch.distributed.resolve_process_group`) to share the chunks and sum the
+            gradient over; None: this process does everything.
     Returns:
         a :class:`StepResult`. The gradients are *accumulated* into ``points.grad`` (zero them
         first).
@@ -98,7 +99,7 @@ def backward_step(
     points = context.points
     if not isinstance(points, torch.Tensor) or not points.requires_grad:
         raise ValueError(f"context.points must be a tensor that requires grad, got {describe(points)}")
-    rank, world = _rank_world(process_group)
+    rank, world = rank_world(process_group)
     res = StepResult(seconds=dict.fromkeys(("render", "frames", "points", "backward", "reduce"), 0.0))
     k_total = int(frames.shape[0])
     if frame_loss is not None and k_total:
@@ -140,74 +141,14 @@ def backward_step(
         res.terms.update(point_loss.weighted_breakdown())
     if world > 1:
         t0 = time.perf_counter()
-        all_reduce_gradients([points], process_group)
-        res.total, res.terms = _all_reduce_logs(res.total, res.terms, process_group, points)
+        # Every process knows every term's name (the same losses): the values travel with the
+        # gradient in one collective.
+        names = [n for loss in (frame_loss, point_loss) if loss is not None
+                 for n, w in loss.weights.items() if w != 0.0]  # fmt: skip
+        logs = torch.tensor([res.total] + [res.terms.get(n, 0.0) for n in names],
+                            dtype=points.dtype, device=points.device)  # fmt: skip
+        all_reduce_gradients([points], process_group, extra=[logs])
+        values = logs.tolist()
+        res.total, res.terms = values[0], dict(zip(names, values[1:], strict=True))
         res.seconds["reduce"] += time.perf_counter() - t0
     return res
-
-
-def _group(process_group: object):
-    import torch.distributed as dist
-
-    return None if isinstance(process_group, str) else process_group, dist
-
-
-def resolve_process_group(process_group: object) -> object:
-    """``"auto"``: the default group when ``torch.distributed`` is initialised with more than
-    one process, else None (one process); None or a group: returned as is."""
-    if isinstance(process_group, str):
-        if process_group != "auto":
-            raise ValueError(f"process_group must be 'auto', None or a process group, got {process_group!r}")
-        import torch.distributed as dist
-
-        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-            return "default"
-        return None
-    return process_group
-
-
-def _rank_world(process_group: object) -> tuple[int, int]:
-    if process_group is None:
-        return 0, 1
-    group, dist = _group(process_group)
-    if not dist.is_available() or not dist.is_initialized():
-        raise ValueError("process_group was given but torch.distributed is not initialised")
-    return dist.get_rank(group), dist.get_world_size(group)
-
-
-rank_world = _rank_world
-
-
-def all_reduce_gradients(params: list[torch.Tensor], process_group: object = "default") -> None:
-    """Sum every parameter's ``.grad`` over the processes of ``process_group`` (in place).
-
-    A parameter without a gradient on some process takes part with zeros, so every process
-    ends with the same gradient. The gradients travel as one flat tensor (one collective).
-    """
-    group, dist = _group(process_group)
-    grads = []
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        grads.append(p.grad)
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=group)
-    offset = 0
-    for g in grads:
-        n = g.numel()
-        g.copy_(flat[offset : offset + n].view_as(g))
-        offset += n
-
-
-def _all_reduce_logs(total: float, terms: dict[str, float], process_group, ref: torch.Tensor):
-    group, dist = _group(process_group)
-    names = sorted(terms)
-    # Every process must send the same names: gather them first (a handful of strings).
-    all_names: list[list[str]] = [[] for _ in range(dist.get_world_size(group))]
-    dist.all_gather_object(all_names, names, group=group)
-    names = sorted({n for ns in all_names for n in ns})
-    vec = torch.tensor([total] + [terms.get(n, 0.0) for n in names], dtype=torch.float64,
-                       device=ref.device)  # fmt: skip
-    dist.all_reduce(vec, op=dist.ReduceOp.SUM, group=group)
-    values = vec.tolist()
-    return values[0], dict(zip(names, values[1:], strict=True))
