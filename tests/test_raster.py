@@ -1,6 +1,8 @@
 """The fast rasterizer against its executable specification, finite differences and geometry."""
 
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -8,11 +10,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from vecsketch import render_strokes, render_strokes_reference
-from vecsketch.bezier import closest_point
+from vecsketch.bezier import bounding_box, closest_point, subcurve
 from vecsketch.raster import FILTER_RADIUS, coverage
 from vecsketch.raster.profile import BOX_WIDTHS
 
 F64 = torch.float64
+F32 = torch.float32
 # every test here runs on both backends (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("raster_backend")
 
@@ -342,6 +345,230 @@ def test_fast_distance_search_is_exact_on_tight_tiny_strokes():
     assert inside.sum() > 1000
     err = (dd - ref)[inside].abs().max().item()
     assert err < 1e-6, err
+
+
+# ------------------------------------------------------------------- huge values
+
+# float32 scenes are compared with the float64 reference of the same (float32) values
+_TOL = {F64: 1e-9, F32: 2e-4}
+_HB, _WB = 14, 18  # canvas of the huge-value tests (small: the reference is dense)
+
+
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 30.0),
+    dtype=st.sampled_from([F32, F64]),
+)
+def test_huge_widths_match_the_reference(seed, exponent, dtype):
+    """Widths of 1e3..1e30 px (the compiled path's tile bounds once overflowed int64 and drew
+    nothing): the same image as the reference, and in float64 the same gradients."""
+    P, w, c, bg = random_scene(seed, B=1, N=3, H=_HB, W=_WB)
+    g = torch.Generator().manual_seed(seed)
+    huge = torch.rand(1, 3, generator=g, dtype=F64) < 0.5
+    huge[0, seed % 3] = True
+    w = torch.where(huge, 10.0**exponent * (1 + torch.rand(1, 3, generator=g, dtype=F64)), w)
+    c[..., 3] = 0.3 + 0.7 * c[..., 3]  # ink that shows through the layers above
+    x = [t.to(dtype).requires_grad_() for t in (P, w, c)]
+    out = render_strokes(*x, height=_HB, width=_WB, background=bg.to(dtype))
+    r = [t.detach().double().requires_grad_() for t in x]
+    ref = render_strokes_reference(*r, height=_HB, width=_WB, background=bg)
+    torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
+    if dtype == F64:
+        gout = torch.randn(ref.shape, generator=g, dtype=F64)
+        got = torch.autograd.grad((out * gout).sum(), x)
+        want = torch.autograd.grad((ref * gout).sum(), r)
+        for name, a, b in zip(("points", "widths", "colors"), got, want, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-7 * (1 + b.abs().max().item()), rtol=0,
+                                       msg=name)  # fmt: skip
+
+
+def _ray(seed, exponent):
+    """A stroke from a point on the canvas whose other control points lie 10^exponent px away,
+    within 60 degrees of one direction n (the curve then never comes back)."""
+    g = torch.Generator().manual_seed(seed)
+    P0 = torch.rand(2, generator=g, dtype=F64) * torch.tensor([_WB, _HB], dtype=F64)
+    angle = float(torch.rand((), generator=g)) * 2 * math.pi
+    angles = angle + (torch.rand(3, generator=g, dtype=F64) * 2 - 1) * (math.pi / 3)
+    far = 10.0 ** (exponent + torch.rand(3, generator=g, dtype=F64))
+    ends = P0 + far[:, None] * torch.stack((angles.cos(), angles.sin()), -1)
+    return torch.cat((P0[None], ends))[None], float(far.min())
+
+
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 30.0),
+    width=st.floats(0.0, 5.0),
+    dtype=st.sampled_from([F32, F64]),
+)
+def test_far_control_points_match_the_reference(seed, exponent, width, dtype):
+    """Control points 1e3..1e30 px away (nothing drawn on the compiled path once; float32 off by
+    up to 1 on the tensor path). Truth: the reference on the same curve cut to its part that
+    can reach the canvas. Every control point but P0 lies within 60 degrees of a direction n,
+    so (c(t) - P0) . n >= cos(60) * min_k |P_k - P0| * t, beyond the canvas' reach for t >= h:
+    the cut [0, h] (the reference's own float64 sampling cannot resolve t ~ 1e-29 on the
+    whole curve) loses nothing, and its control points are of the canvas' size."""
+    P, nearest = _ray(seed, exponent)
+    P = P.to(dtype).double()  # the values float32 holds
+    h = min(1.0, (math.hypot(_HB, _WB) + width / 2 + FILTER_RADIUS + 1) / (0.5 * nearest))
+    x = P.to(dtype).requires_grad_()
+    out = render_strokes(x, width, height=_HB, width=_WB, background=0.3)
+    p64 = P.clone().requires_grad_()
+    ref = render_strokes_reference(subcurve(p64, 0.0, h), width, height=_HB, width=_WB,
+                                   background=0.3)  # fmt: skip
+    torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
+    gout = torch.randn(ref.shape, generator=torch.Generator().manual_seed(seed), dtype=F64)
+    (got,) = torch.autograd.grad((out * gout.to(dtype)).sum(), x)
+    (want,) = torch.autograd.grad((ref * gout).sum(), p64)
+    if dtype == F64:  # each control point's gradient (~1e-29 for the far ones) to 1e-7 of itself
+        err = (got - want).norm(dim=-1) / want.norm(dim=-1).clamp_min(1e-300)
+        assert err.max() < 1e-7, (err, want)
+    else:  # float32 cannot hold the far points' tiny gradients: compared to the largest
+        torch.testing.assert_close(got.double(), want, atol=1e-5 * want.abs().max().item(), rtol=0)
+
+
+def _axis_line_truth(P, width, vertical):
+    """The segment a line of constant y (x if vertical) covers, cut to the canvas' reach."""
+    Q = P[0].flip(-1) if vertical else P[0]
+    box = bounding_box(Q)  # the x range c_x(t) covers (exact at a moderate end point)
+    size = _HB if vertical else _WB
+    margin = width / 2 + FILTER_RADIUS + 4
+    xa, xb = max(float(box[0, 0]), -margin), min(float(box[1, 0]), size + margin)
+    if xa > xb:  # the range misses the canvas: a segment beyond reach
+        xa = xb = -2 * margin
+    seg = torch.tensor([[xa + (xb - xa) * k / 3, float(Q[0, 1])] for k in range(4)], dtype=F64)
+    return (seg.flip(-1) if vertical else seg)[None]
+
+
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 30.0),
+    width=st.floats(0.0, 5.0),
+    dtype=st.sampled_from([F32, F64]),
+    vertical=st.booleans(),
+    one_end_on_canvas=st.booleans(),
+)
+def test_far_axis_aligned_lines_match_the_reference(
+    seed, exponent, width, dtype, vertical, one_end_on_canvas
+):
+    """Lines of constant y (or x) whose other coordinates are +-1e3..1e30, some crossing the
+    canvas from far outside. float64 locates a point in the middle of such a curve only to
+    ~1e14 px in x (so does the reference), but y stays exact: the truth is the reference on
+    the segment of that y the curve covers."""
+    g = torch.Generator().manual_seed(seed)
+    size, across = (_HB, _WB) if vertical else (_WB, _HB)
+    y0 = float(torch.rand((), generator=g)) * across
+    sign = torch.where(torch.rand(4, generator=g) < 0.5, -1.0, 1.0).double()
+    xs = sign * 10.0 ** (exponent + torch.rand(4, generator=g, dtype=F64))
+    if one_end_on_canvas:
+        xs[0] = float(torch.rand((), generator=g)) * size
+    P = torch.stack((xs, torch.full((4,), y0, dtype=F64)), -1)[None]
+    P = (P.flip(-1) if vertical else P).to(dtype)
+    out = render_strokes(P, width, height=_HB, width=_WB, background=0.3)
+    truth = _axis_line_truth(P.double(), width, vertical)
+    ref = render_strokes_reference(truth, width, height=_HB, width=_WB, background=0.3)
+    torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("vertical", [False, True])
+def test_line_from_far_outside_crosses_the_canvas(dtype, vertical):
+    """x from -1e30 to 1e30 at y = mid: a full line across the canvas. Every column holds
+    exactly the stroke's width in ink (the sampled prefiltered profile conserves it)."""
+    H, W, width = 21, 26, 2.5
+    mid = (W if vertical else H) / 2 + 0.3
+    xs = torch.tensor([-1e30, -1e30 / 3, 1e30 / 3, 1e30], dtype=F64)
+    P = torch.stack((xs, torch.full((4,), mid, dtype=F64)), -1)
+    P = (P.flip(-1) if vertical else P)[None].to(dtype)
+    out = render_strokes(P, width, height=H, width=W)
+    ink = (1 - out[0].double()).sum(1 if vertical else 0)  # across the line
+    torch.testing.assert_close(ink, torch.full_like(ink, width), atol=1e-6, rtol=0)
+    seg = torch.tensor([[-10.0, mid], [10.0, mid], [W + 10.0, mid], [W + 30.0, mid]], dtype=F64)
+    if vertical:
+        seg = torch.tensor([[mid, -10.0], [mid, 10.0], [mid, H + 10.0], [mid, H + 30.0]], dtype=F64)
+    ref = render_strokes_reference(seg[None], width, height=H, width=W)
+    torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
+
+
+def test_widths_beyond_float32_are_a_clear_error():
+    P = torch.tensor([[[2.0, 2.0], [4.0, 3.0], [6.0, 5.0], [8.0, 8.0]]])
+    for widths in (1e39, torch.tensor([1e39], dtype=F64)):
+        with pytest.raises(
+            ValueError, match=r"widths = 1e\+39 is beyond the largest torch.float32 .*float64"
+        ):
+            render_strokes(P, widths, height=10, width=10)
+    out = render_strokes(P.double(), 1e39, height=10, width=10)  # float64 holds it: all ink
+    assert (out == 0).all()
+
+
+def test_canvas_too_large_is_refused_up_front():
+    """10^6 x 10^6 pixels: refused with what it would need, not a MemoryError from torch."""
+    P = torch.tensor([[[2.0, 2.0], [4.0, 3.0], [6.0, 5.0], [8.0, 8.0]]])
+    # float32 output 12e12 bytes, tile tables 16 bytes per 4x4 tile: 1e12
+    with pytest.raises(
+        ValueError, match=r"needs at least 13,000 GB \(12,000 GB for the .*output.*limit"
+    ):
+        render_strokes(P, 1.0, height=10**6, width=10**6)
+    with pytest.raises(ValueError, match=r"needs at least 50,000 GB"):
+        render_strokes(P.double()[None].expand(2, 1, 4, 2), 1.0, height=10**6, width=10**6)
+    with pytest.raises(ValueError, match=r"10000000 x 10"):
+        render_strokes_reference(P, 1.0, height=10**7, width=10**7)
+
+
+def test_canvas_limit_is_the_memory_there(monkeypatch):
+    from vecsketch.raster import inputs
+
+    monkeypatch.setattr(inputs, "memory_limit", lambda device: 4_000_000)
+    P = torch.tensor([[[2.0, 2.0], [4.0, 3.0], [6.0, 5.0], [8.0, 8.0]]], dtype=F64)
+    # 3 * 399 * 400 * 8 bytes of output + 100 * 100 tiles * 16 bytes = 3.99e6 bytes; one more
+    # row: 3.85e6 + 101 * 100 * 16 = 4.01e6
+    assert render_strokes(P, 1.0, height=399, width=400).shape == (3, 399, 400)
+    with pytest.raises(
+        ValueError, match=r"at least 0.00401 GB .* more than the 0.004 GB of memory on cpu"
+    ):
+        render_strokes(P, 1.0, height=401, width=400)
+
+
+_THREADS_CHECK = """
+import sys, torch
+threads, backend = int(sys.argv[1]), sys.argv[2]
+torch.set_num_threads(threads)
+import vecsketch.raster as vr
+vr.set_backend(backend)
+seen = []
+if backend == "numba":  # record the thread count each parallel kernel runs with
+    import numba
+    import vecsketch.raster.cpu_kernels as K
+    for name in ("_forward", "_backward"):
+        def spy(*args, _kernel=getattr(K, name)):
+            seen.append(numba.get_num_threads())
+            return _kernel(*args)
+        setattr(K, name, spy)
+    want = min(threads, numba.config.NUMBA_NUM_THREADS)
+P = torch.tensor([[[2.0, 2.0], [9.0, 3.0], [4.0, 12.0], [14.0, 14.0]]], requires_grad=True)
+vr.render_strokes(P, 2.0, height=16, width=16).sum().backward()
+assert torch.get_num_threads() == threads, ("torch", torch.get_num_threads())
+if backend == "numba":
+    assert seen == [want, want], seen
+    numba.set_num_threads(1)  # (numba's own start may move torch's count: set it again)
+    torch.set_num_threads(threads)
+    vr.render_strokes(P, 2.0, height=16, width=16).sum().backward()
+    assert torch.get_num_threads() == threads, ("torch", torch.get_num_threads())
+    assert numba.get_num_threads() == 1, ("numba", numba.get_num_threads())
+    assert seen[2:] == [want, want], seen
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_rendering_leaves_the_thread_counts_alone(raster_backend, threads):
+    """In a fresh interpreter (numba's OpenMP layer starts at the first parallel kernel and used
+    to set torch's thread count to its own), torch's and numba's counts stay as they were and
+    the kernels run on torch's."""
+    if raster_backend == "torch" and threads == 2:
+        pytest.skip("one fresh interpreter is enough for the tensor path")
+    proc = subprocess.run([sys.executable, "-c", _THREADS_CHECK, str(threads), raster_backend],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
 
 
 # ------------------------------------------------------------------- API, shapes, errors

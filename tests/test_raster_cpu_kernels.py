@@ -4,6 +4,7 @@ Values and gradients against the reference are covered by test_raster.py, which 
 on both backends; here are the properties only this path has.
 """
 
+import math
 import os
 import subprocess
 import sys
@@ -41,7 +42,7 @@ def test_search_is_exact_per_stroke_and_pixel(seed):
     P, w = _knots(seed)
     S, H = P.shape[0], 64
     reach = (0.5 * w + FILTER_RADIUS).numpy()
-    geo, stroke = K._split_strokes(P.numpy(), reach)
+    geo, stroke = K._split_strokes(P.numpy(), reach, H, H)
     tile_start, entry = K._bin_pieces(geo, stroke, reach, S, 1, H, H)
     lanes, d2, ss = np.empty((K._LANES, 16)), np.empty(16), np.empty(16)
     qs, ks, ds = [], [], []
@@ -77,7 +78,7 @@ def test_search_matches_closest_point_property(pts, width):
     """Hypothesis over single strokes (cusps, loops, dots, collinear) on a 20x20 canvas."""
     P = torch.tensor(pts, dtype=F64).view(1, 4, 2)
     reach = np.array([0.5 * width + FILTER_RADIUS])
-    geo, stroke = K._split_strokes(P.numpy(), reach)
+    geo, stroke = K._split_strokes(P.numpy(), reach, 20, 20)
     tile_start, entry = K._bin_pieces(geo, stroke, reach, 1, 1, 20, 20)
     lanes, d2, ss = np.empty((K._LANES, 16)), np.empty(16), np.empty(16)
     for tile in range(tile_start.shape[0] - 1):
@@ -204,3 +205,97 @@ except ValueError as err:
         assert lines[0] == first, proc.stderr
         # a bad value is reported, naming the variable, at the first render
         assert (len(lines) == 2 and "VECSKETCH_RASTER_BACKEND" in lines[1]) == (value == "fastest")
+
+
+# ------------------------------------------------- the rules both backends share, compiled
+
+
+def _edge_pieces(seed, n=400):
+    """(M, 4, 2) pieces: random knots, dots, dots at the tolerance, repeated control points,
+    closed chords, exact 45-degree tangents, straight lines, huge and tiny coordinates."""
+    g = torch.Generator().manual_seed(seed)
+    start = (torch.rand(n, 1, 2, generator=g, dtype=F64) * 2 - 1) * 10.0 ** torch.randint(
+        -3, 31, (n, 1, 1), generator=g
+    ).to(F64)
+    scale = 10.0 ** torch.randint(-14, 6, (n, 1, 1), generator=g).to(F64)
+    steps = (torch.rand(n, 3, 2, generator=g, dtype=F64) * 2 - 1) * scale
+    P = torch.cat([start, start + steps.cumsum(1)], 1)
+    size = P.abs().amax(dim=(1, 2))
+    k = torch.arange(n) % 8
+    P[k == 1] = P[k == 1][:, :1].expand(-1, 4, -1)  # a dot
+    # a polygon of length exactly about DOT_TOLERANCE * (size + 1), either side of it
+    tol = (K.pieces.DOT_TOLERANCE * (size + 1.0))[:, None]
+    side = torch.tensor([1 - 1e-15, 1.0, 1 + 1e-15], dtype=F64).repeat(n)[:n, None]
+    x = P[:, :1, 0] + torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=F64) * (tol * side / 3)
+    line = torch.stack([x, P[:, :1, 1].expand(-1, 4)], -1)
+    P[k == 2] = line[k == 2]
+    P[k == 3, 1] = P[k == 3, 0]  # a zero first step
+    P[k == 4, 3] = P[k == 4, 0]  # a closed chord
+    diag = torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 1.0], [3.0, 0.0]], dtype=F64)
+    P[k == 5] = P[k == 5, :1] + diag * scale[k == 5]  # tangents at exactly 45 degrees
+    P[k == 6] = (
+        P[k == 6, :1] + torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=F64)[:, None] * steps[k == 6, :1]
+    )  # a straight line
+    return P
+
+
+def test_compiled_rules_decide_as_the_tensor_rules():
+    """pieces.is_dot, box_meets_canvas and box_within are one definition each, compiled by
+    numba for the kernels: the same decisions on random and edge-case inputs."""
+    from vecsketch.raster import pieces as Pc
+
+    g = torch.Generator().manual_seed(0)
+    size = 10.0 ** (torch.rand(600, generator=g, dtype=F64) * 50 - 20)
+    size[:5] = torch.tensor([0.0, 1e-300, 1.0, 1e30, 1e308], dtype=F64)
+    at = Pc.DOT_TOLERANCE * (size + 1.0)
+    poly = torch.cat([at, torch.nextafter(at, at + 1), torch.nextafter(at, at - 1), at * 0,
+                      at * torch.rand(600, generator=g, dtype=F64) * 2])  # fmt: skip
+    size = size.repeat(5)
+    want = Pc.is_dot(poly, size)
+    got = torch.tensor([K._is_dot(p, s) for p, s in zip(poly.tolist(), size.tolist(), strict=True)])
+    assert torch.equal(got, want) and 0 < int(want.sum()) < want.numel()
+
+    H, W = 13, 17
+    edges = torch.tensor([0.5, -0.5, W - 0.5, H - 0.5, W + 0.5, 0.0, -1e30, 1e30], dtype=F64)
+    lo = torch.cat([edges[torch.randint(0, 8, (2000, 2), generator=g)],
+                    (torch.rand(2000, 2, generator=g, dtype=F64) * 2 - 0.5) * W])  # fmt: skip
+    hi = lo + torch.cat([torch.zeros(2000, 2, dtype=F64), torch.rand(2000, 2, generator=g) * 9])
+    margin = torch.tensor([0.0, 1.0, 7.5, 1e31], dtype=F64).repeat(1000)
+    want = Pc.box_meets_canvas(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1], H, W)
+    got = [K._box_meets_canvas(*b, H, W) for b in torch.cat([lo, hi], 1).tolist()]
+    assert torch.equal(torch.tensor(got), want) and 0 < int(want.sum()) < want.numel()
+    want = Pc.box_within(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1], margin, H, W)
+    got = [K._box_within(*b, m, H, W) for b, m in zip(torch.cat([lo, hi], 1).tolist(),
+                                                      margin.tolist(), strict=True)]  # fmt: skip
+    assert torch.equal(torch.tensor(got), want) and 0 < int(want.sum()) < want.numel()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_split_and_tight_decisions_agree_with_the_tensor_path(seed):
+    """The simplicity test (cone, dots) and the tight flag exist twice (tensor and per-piece
+    loops) on shared constants: the same decisions on random and edge-case pieces."""
+    from vecsketch.bezier import power_coefficients
+    from vecsketch.raster import pieces as Pc
+
+    P = _edge_pieces(seed)
+    for max_len in (2.0 * Pc.PIECE_LENGTH, math.inf):
+        want = Pc._needs_split(P, max_len)
+        got = torch.tensor([K._needs_split(C, max_len) for C in P.numpy()])
+        assert torch.equal(got, want), (got != want).nonzero()
+    assert 0 < int(want.sum()) < want.numel()
+    # The tight flag bounds the curvature |c' x c''| / |c'|^3, which is 0/0 where the speed
+    # vanishes (a zero step) and rounding noise on a straight line: there its decision rests on
+    # how the power basis is rounded (torch's batched einsum, the loops' explicit sums), and
+    # either is exact (tight only means a more careful search). Compared on the others.
+    P = P[(torch.arange(P.shape[0]) % 8)[:, None].ne(torch.tensor([2, 3, 6])).all(1)]
+    g = torch.Generator().manual_seed(seed)
+    reach = 10.0 ** (torch.rand(P.shape[0], generator=g, dtype=F64) * 6 - 2)
+    non_simple = torch.rand(P.shape[0], generator=g) < 0.2
+    want = Pc._tight(P, power_coefficients(P), reach, non_simple)
+    geo = np.empty((1, K.NGEO))
+    got = []
+    for C, r, ns in zip(P.numpy(), reach.tolist(), non_simple.tolist(), strict=True):
+        K._emit(geo, 0, C, 0.0, 1.0, r, ns)
+        got.append(geo[0, K._TIGHT] > 0.5)
+    assert torch.equal(torch.tensor(got), want), (torch.tensor(got) != want).nonzero()
+    assert 0 < int(want.sum()) < want.numel()

@@ -33,8 +33,6 @@ __all__ = [
     "closest_point",
 ]
 
-_BINOMIAL = (1.0, 3.0, 3.0, 1.0)
-
 # Bernstein -> power basis: c(t) = a t^3 + b t^2 + c t + d, rows are (a, b, c, d).
 _TO_POWER = (
     (-1.0, 3.0, -3.0, 1.0),

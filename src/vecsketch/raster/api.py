@@ -7,7 +7,7 @@ import os
 
 import torch
 
-from vecsketch.raster.fast import RenderStrokesFunction
+from vecsketch.raster.fast import RenderStrokesFunction, needs_float64
 from vecsketch.raster.inputs import prepare_scene
 
 BACKENDS = ("auto", "numba", "torch")
@@ -101,7 +101,9 @@ def render_strokes(
         (B, 3, H, W), or (3, H, W) for unbatched points; same dtype and device as ``points``.
 
     Strokes follow SVG's model (points within width/2 of the curve, round caps) prefiltered by a
-    fixed 2.15-px kernel (docs/rasterizer.md). CPU tensors go through compiled kernels when
+    fixed 2.15-px kernel (docs/rasterizer.md). Control points and widths may be huge (strokes are
+    clipped to the canvas' neighbourhood; float32 points beyond 8192 px are computed in float64
+    on the tensor path); a canvas whose output cannot fit in memory is a ValueError. CPU tensors go through compiled kernels when
     numba is installed, others through tensor operations (:func:`set_backend`). Differentiable w.r.t. points, widths, colors and a
     tensor background, through a hand-written backward; cost grows with the area the strokes
     touch, not with H x W x N.
@@ -118,13 +120,13 @@ def render_strokes(
     if scene.num_strokes == 0:
         out = scene.background_image().clone()
     else:
-        out = _function(scene.points.device).apply(
-            scene.points,
-            scene.widths,
-            scene.colors,
-            scene.bg_color,
-            scene.bg_image,
-            scene.height,
-            scene.width,
-        )
+        fn = _function(scene.points.device)
+        args = (scene.points, scene.widths, scene.colors, scene.bg_color, scene.bg_image)
+        # far-flung float32 points: the tensor path computes in float64 (autograd casts back)
+        upcast = fn is RenderStrokesFunction and needs_float64(scene.points)
+        if upcast:
+            args = tuple(None if x is None else x.double() for x in args)
+        out = fn.apply(*args, scene.height, scene.width)
+        if upcast:
+            out = out.float()
     return out if scene.batched else out[0]

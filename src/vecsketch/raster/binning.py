@@ -18,11 +18,14 @@ from dataclasses import dataclass
 
 import torch
 
-from vecsketch.raster.pieces import Pieces
+from vecsketch.raster.pieces import Pieces, box_meets_canvas
 
 TILE = 4
 TILE_BITS = TILE.bit_length() - 1
 assert 1 << TILE_BITS == TILE
+#: Distance from a tile's centre to its farthest pixel centre (the half diagonal), plus slack:
+#: a piece farther than reach + hull deviation + this from the centre touches none of its pixels.
+TILE_CENTRE_RADIUS = (TILE - 1) * math.sqrt(0.5) + 1e-3
 
 
 @dataclass
@@ -75,12 +78,7 @@ def bin_pieces(
     jx1 = torch.floor(hi[:, 0] - 0.5).clamp(-1, width - 1).long()
     jy0 = torch.ceil(lo[:, 1] - 0.5).clamp(0, height - 1).long()
     jy1 = torch.floor(hi[:, 1] - 0.5).clamp(-1, height - 1).long()
-    inside = (
-        (hi[:, 0] >= 0.5)
-        & (lo[:, 0] <= width - 0.5)
-        & (hi[:, 1] >= 0.5)
-        & (lo[:, 1] <= height - 0.5)
-    )
+    inside = box_meets_canvas(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1], height, width)
     inside &= (jx1 >= jx0) & (jy1 >= jy0)
     tx0, ty0 = jx0 >> TILE_BITS, jy0 >> TILE_BITS  # shifts: int64 // is slow on CPU
     nx = ((jx1 >> TILE_BITS) - tx0 + 1) * inside
@@ -90,7 +88,7 @@ def bin_pieces(
     # per-piece columns gathered once per entry: chord start and vector, 1/|e|^2, the reach
     # test's limit (reach + hull deviation + the tile's half diagonal), tile range, sort key base
     a, e, inv, dev = pieces.chord()
-    lim = r + dev + ((TILE - 1) * math.sqrt(0.5) + 1e-3)
+    lim = r + dev + TILE_CENTRE_RADIUS
     fcols = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
     stroke = pieces.stroke
     key_base = (stroke // num_strokes) * (ty_count * tx_count * num_strokes) + stroke % num_strokes

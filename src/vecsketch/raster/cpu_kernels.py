@@ -6,10 +6,10 @@ plain Python loops to machine code at first use (LLVM through pip wheels: no C c
 here the same steps run as loops over tiles, entries and pixels that keep everything in
 registers and caches (the search over a tile's 16 pixels in SIMD lanes):
 
-1. ``_split_strokes``: per stroke, the uniform split by control-polygon length and the halving of
-   non-simple pieces (same tests as :mod:`vecsketch.raster.pieces`), emitting each piece's
-   geometry row: chord, hull deviation, power-basis coefficients, chord-projection cubic, tight
-   flag and bounding box;
+1. ``_split_strokes``: per stroke, the clip to the spans that can touch the canvas, the uniform
+   split by control-polygon length and the halving of non-simple pieces (same tests, constants
+   and rules as :mod:`vecsketch.raster.pieces`), emitting each piece's geometry row: chord, hull
+   deviation, power-basis coefficients, chord-projection cubic, tight flag and bounding box;
 2. ``_bin_pieces``: a counting sort of (tile, piece) entries by tile; pieces come out in stroke
    order, so a stable sort leaves each tile's entries in compositing order;
 3. ``_forward``: per tile and pixel, the nearest point on each entry's piece (chord culling,
@@ -24,6 +24,7 @@ does); images stay in the input dtype. Import this module lazily: importing numb
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numba
@@ -32,19 +33,35 @@ import torch
 from numba import njit, prange
 from torch.autograd.function import once_differentiable
 
-from vecsketch.raster.binning import TILE
-from vecsketch.raster.fast import background_canvas
-from vecsketch.raster.pieces import MAX_DEPTH, MAX_INITIAL_PIECES, PIECE_LENGTH
-from vecsketch.raster.profile import BOX_WIDTHS, FILTER_RADIUS
+from vecsketch.raster import pieces
+from vecsketch.raster.binning import TILE, TILE_CENTRE_RADIUS
+from vecsketch.raster.fast import (
+    CULL_SLACK,
+    MIN_CURVATURE,
+    MIN_SIGMA_SLOPE,
+    SEARCH_SAMPLES,
+    SIGMA_STEPS,
+    background_canvas,
+)
+from vecsketch.raster.pieces import (
+    CONE_COS,
+    MAX_CLIP_DEPTH,
+    MAX_DEPTH,
+    MAX_INITIAL_PIECES,
+    PIECE_LENGTH,
+    TIGHT_MARGIN,
+    TIGHT_SAMPLES,
+    ZERO_STEP,
+)
+from vecsketch.raster.profile import FILTER_RADIUS, TAIL_BREAKS, TAIL_SCALE
 
+# numba freezes these imported constants and rules into its cache, which it keys on this file
+# only: after editing them in their own modules, touch this file (docs/rasterizer.md).
 assert TILE == 4  # the kernels address a tile's pixel i as (i & 3, i >> 2)
-_COS_45 = 0.7071067811865476
 _R = FILTER_RADIUS
-_TAIL_SCALE = 1.0 / (6.0 * math.prod(BOX_WIDTHS))
-_B1, _B2, _B3 = (-FILTER_RADIUS + a for a in BOX_WIDTHS)
+_B1, _B2, _B3 = TAIL_BREAKS
 _NEWTON = 4  # plain Newton steps; a candidate still moving after them gets the sampled search
 _SEARCH = 40  # most bracketed Newton steps after the sampled search (it stops on convergence)
-_SAMPLES = 9
 _TOL = 1e-12
 
 # columns of a piece's geometry row
@@ -59,6 +76,12 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 _PAR = dict(_JIT, parallel=True)
 _CHUNKS = 256  # tile ranges handed to threads (more than threads: strokes cluster)
 _NSLOT = 13  # gradient slot: points (8), width, colour (4)
+
+# the rules pieces.py defines for tensors, compiled as they are
+_is_dot = njit(**_JIT)(pieces.is_dot)
+_box_meets_canvas = njit(**_JIT)(pieces.box_meets_canvas)
+_box_within = njit(**_JIT)(pieces.box_within)
+_clip_margin = njit(**_JIT)(pieces.clip_margin)
 
 
 @njit(**_JIT)
@@ -82,10 +105,10 @@ def _needs_split(C, max_len):
     ex = C[3, 0] - C[0, 0]
     ey = C[3, 1] - C[0, 1]
     en = math.sqrt(ex * ex + ey * ey)
-    scale = 0.0
+    size = 0.0
     for k in range(4):
-        scale = max(scale, abs(C[k, 0]), abs(C[k, 1]))
-    scale += 1.0
+        size = max(size, abs(C[k, 0]), abs(C[k, 1]))
+    scale = size + 1.0
     poly = 0.0
     in_cone = True
     for k in range(3):
@@ -93,9 +116,9 @@ def _needs_split(C, max_len):
         hy = C[k + 1, 1] - C[k, 1]
         hn = math.sqrt(hx * hx + hy * hy)
         poly += hn
-        if not (hx * ex + hy * ey >= _COS_45 * hn * en or hn <= 1e-12 * scale):
+        if not (hx * ex + hy * ey >= CONE_COS * hn * en or hn <= ZERO_STEP * scale):
             in_cone = False
-    if poly <= 1e-9 * scale:  # a dot: the distance is exact whatever the piece
+    if _is_dot(poly, size):
         return False
     simple = in_cone and en > 0
     return (not simple) or poly > max_len
@@ -115,7 +138,7 @@ def _emit(geo, n, C, t0, dt, reach, non_simple):
         u = min(max((rx * ex + ry * ey) / safe, 0.0), 1.0)
         ox, oy = rx - u * ex, ry - u * ey
         dev = max(dev, math.sqrt(ox * ox + oy * oy))
-    lim = reach + dev + 1e-4
+    lim = reach + dev + CULL_SLACK
     g = geo[n]
     g[_AX], g[_AY], g[_EX], g[_EY], g[_INV], g[_LIM2] = ax, ay, ex, ey, inv, lim * lim
     g[_DEV] = dev
@@ -128,17 +151,17 @@ def _emit(geo, n, C, t0, dt, reach, non_simple):
     g[_SA] = (g[_PAX] * ex + g[_PAY] * ey) * inv
     g[_SB] = (g[_PBX] * ex + g[_PBY] * ey) * inv
     g[_SC] = (g[_PCX] * ex + g[_PCY] * ey) * inv
-    # tight (pieces._tight): curvature sampled at 5 points, 1.25 kappa reach >= 1
+    # tight (pieces._tight): curvature sampled at TIGHT_SAMPLES points, margin TIGHT_MARGIN
     bent = False
-    for i in range(5):
-        t = 0.25 * i
+    for i in range(TIGHT_SAMPLES):
+        t = i / (TIGHT_SAMPLES - 1)
         d1x = (3.0 * g[_PAX] * t + 2.0 * g[_PBX]) * t + g[_PCX]
         d1y = (3.0 * g[_PAY] * t + 2.0 * g[_PBY]) * t + g[_PCY]
         d2x = 6.0 * g[_PAX] * t + 2.0 * g[_PBX]
         d2y = 6.0 * g[_PAY] * t + 2.0 * g[_PBY]
         cross = abs(d1x * d2y - d1y * d2x)
         sp2 = d1x * d1x + d1y * d1y
-        if cross > 0 and 1.25 * reach * cross >= sp2 * math.sqrt(sp2):
+        if cross > 0 and TIGHT_MARGIN * reach * cross >= sp2 * math.sqrt(sp2):
             bent = True
     poly = 0.0
     scale = 0.0
@@ -147,7 +170,7 @@ def _emit(geo, n, C, t0, dt, reach, non_simple):
     for k in range(3):
         hx, hy = C[k + 1, 0] - C[k, 0], C[k + 1, 1] - C[k, 1]
         poly += math.sqrt(hx * hx + hy * hy)
-    g[_TIGHT] = 1.0 if ((bent or non_simple) and poly > 1e-9 * (scale + 1.0)) else 0.0
+    g[_TIGHT] = 1.0 if ((bent or non_simple) and not _is_dot(poly, scale)) else 0.0
     g[_T0], g[_DT] = t0, dt
     g[_X0] = min(C[0, 0], C[1, 0], C[2, 0], C[3, 0])
     g[_X1] = max(C[0, 0], C[1, 0], C[2, 0], C[3, 0])
@@ -157,12 +180,13 @@ def _emit(geo, n, C, t0, dt, reach, non_simple):
 
 @njit(**_JIT)
 def _halve(C, L, R):
-    """De Casteljau halves of C (4, 2) into L and R."""
+    """De Casteljau halves of C (4, 2) into L and R (midpoints as in pieces._halves: a/2 + b/2,
+    which never overflows)."""
     for c in range(2):
         p0, p1, p2, p3 = C[0, c], C[1, c], C[2, c], C[3, c]
-        m01, m12, m23 = 0.5 * (p0 + p1), 0.5 * (p1 + p2), 0.5 * (p2 + p3)
-        m012, m123 = 0.5 * (m01 + m12), 0.5 * (m12 + m23)
-        mid = 0.5 * (m012 + m123)
+        m01, m12, m23 = 0.5 * p0 + 0.5 * p1, 0.5 * p1 + 0.5 * p2, 0.5 * p2 + 0.5 * p3
+        m012, m123 = 0.5 * m01 + 0.5 * m12, 0.5 * m12 + 0.5 * m23
+        mid = 0.5 * m012 + 0.5 * m123
         L[0, c], L[1, c], L[2, c], L[3, c] = p0, m01, m012, mid
         R[0, c], R[1, c], R[2, c], R[3, c] = mid, m123, m23, p3
 
@@ -177,11 +201,63 @@ def _grow(geo, stroke, n):
 
 
 @njit(**_JIT)
-def _split_strokes(points, reach):
-    """Simple pieces of all strokes.
+def _box(C):
+    """(lox, loy, hix, hiy): the box of the control points C (4, 2)."""
+    return (
+        min(C[0, 0], C[1, 0], C[2, 0], C[3, 0]),
+        min(C[0, 1], C[1, 1], C[2, 1], C[3, 1]),
+        max(C[0, 0], C[1, 0], C[2, 0], C[3, 0]),
+        max(C[0, 1], C[1, 1], C[2, 1], C[3, 1]),
+    )
+
+
+@njit(**_JIT)
+def _clip(P, r, height, width, stack_c, stack_t, spans_c, spans_t):
+    """:func:`vecsketch.raster.pieces.clip_strokes` for one stroke P (4, 2) of reach r that does
+    not lie within the clip margin: its spans in parameter order, as (spans_c (K, 4, 2),
+    spans_t (K, 2) rows (t0, dt), K), the span buffers grown when short. stack_c
+    (MAX_CLIP_DEPTH + 2, 4, 2) and stack_t (MAX_CLIP_DEPTH + 2, 2) are scratch for the
+    depth-first halving."""
+    margin = _clip_margin(r, height, width)
+    C = np.empty((4, 2))
+    stack_c[0] = P
+    stack_t[0, 0], stack_t[0, 1] = 0.0, 0.0  # (t0, depth)
+    k = 0
+    top = 1
+    while top > 0:
+        top -= 1
+        C[:] = stack_c[top]
+        t0, depth = stack_t[top, 0], int(stack_t[top, 1])
+        dt = 0.5**depth
+        lox, loy, hix, hiy = _box(C)
+        if not _box_meets_canvas(lox - r, loy - r, hix + r, hiy + r, height, width):
+            continue
+        if depth < MAX_CLIP_DEPTH and not _box_within(lox, loy, hix, hiy, margin, height, width):
+            # de Casteljau halves; the right one goes below the left, which pops first
+            _halve(C, stack_c[top + 1], stack_c[top])
+            stack_t[top, 0], stack_t[top + 1, 0] = t0 + 0.5 * dt, t0
+            stack_t[top, 1] = stack_t[top + 1, 1] = depth + 1
+            top += 2
+            continue
+        if k == spans_c.shape[0]:
+            grown_c = np.empty((2 * k, 4, 2))
+            grown_c[:k] = spans_c
+            grown_t = np.empty((2 * k, 2))
+            grown_t[:k] = spans_t
+            spans_c, spans_t = grown_c, grown_t
+        spans_c[k] = C
+        spans_t[k, 0], spans_t[k, 1] = t0, dt
+        k += 1
+    return spans_c, spans_t, k
+
+
+@njit(**_JIT)
+def _split_strokes(points, reach, height, width):
+    """Simple pieces of all strokes on a height x width canvas.
 
     points: (S, 4, 2) float64; reach: (S,) float64. Returns geo (M, NGEO) float64 and stroke
-    (M,) int64, pieces in stroke order (and by parameter within a stroke).
+    (M,) int64, pieces in stroke order (and by parameter within a stroke). Strokes reaching
+    far beyond the canvas are first cut down to their spans that can touch it (:func:`_clip`).
     """
     S = points.shape[0]
     cap = 16 * S + 64  # grown by doubling when short
@@ -193,46 +269,73 @@ def _split_strokes(points, reach):
     st_t = np.empty(depth_cap)
     st_d = np.empty(depth_cap, np.int64)
     C = np.empty((4, 2))
+    clip_c = np.empty((MAX_CLIP_DEPTH + 2, 4, 2))
+    clip_t = np.empty((MAX_CLIP_DEPTH + 2, 2))
+    spans_c = np.empty((8, 4, 2))
+    spans_t = np.empty((8, 2))  # rows (t0, dt): the span is the stroke over [t0, t0 + dt]
     for i in range(S):
         P = points[i]
-        poly = 0.0
-        for k in range(3):
-            hx, hy = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1]
-            poly += math.sqrt(hx * hx + hy * hy)
-        m = int(min(max(math.ceil(poly / PIECE_LENGTH), 1.0), MAX_INITIAL_PIECES))
-        base_dt = 1.0 / m
-        for j in range(m):
-            a = j / m
-            b = a + base_dt
-            _blossom(P, a, a, a, st_c[0], 0)
-            _blossom(P, a, a, b, st_c[0], 1)
-            _blossom(P, a, b, b, st_c[0], 2)
-            _blossom(P, b, b, b, st_c[0], 3)
-            st_t[0] = a
-            st_d[0] = 0
-            top = 1
-            while top > 0:
-                top -= 1
-                for k in range(4):
-                    C[k, 0], C[k, 1] = st_c[top, k, 0], st_c[top, k, 1]
-                t0 = st_t[top]
-                depth = st_d[top]
-                dt = base_dt * 0.5**depth
-                split = _needs_split(C, 2.0 * PIECE_LENGTH)
-                if split and depth < MAX_DEPTH:
-                    # de Casteljau halves; the right one goes below the left, which pops first
-                    _halve(C, st_c[top + 1], st_c[top])
-                    st_t[top], st_t[top + 1] = t0 + 0.5 * dt, t0
-                    st_d[top] = st_d[top + 1] = depth + 1
-                    top += 2
-                    continue
-                if n == geo.shape[0]:
-                    geo, stroke = _grow(geo, stroke, n)
-                non_simple = split and _needs_split(C, np.inf)
-                _emit(geo, n, C, t0, dt, reach[i], non_simple)
-                stroke[n] = i
-                n += 1
+        lox, loy, hix, hiy = _box(P)
+        if _box_within(lox, loy, hix, hiy, _clip_margin(reach[i], height, width), height, width):
+            spans_c[0] = P
+            spans_t[0, 0], spans_t[0, 1] = 0.0, 1.0
+            num_spans = 1
+        else:
+            spans_c, spans_t, num_spans = _clip(
+                P, reach[i], height, width, clip_c, clip_t, spans_c, spans_t
+            )
+        for q in range(num_spans):
+            Q = spans_c[q]
+            span_t0, span_dt = spans_t[q, 0], spans_t[q, 1]
+            poly = 0.0
+            for k in range(3):
+                hx, hy = Q[k + 1, 0] - Q[k, 0], Q[k + 1, 1] - Q[k, 1]
+                poly += math.sqrt(hx * hx + hy * hy)
+            # clamp before the integer conversion (math.ceil gives an int64)
+            m = max(math.ceil(min(poly / PIECE_LENGTH, MAX_INITIAL_PIECES)), 1)
+            base_dt = span_dt / m
+            for j in range(m):
+                a = j / m
+                b = a + 1.0 / m
+                _blossom(Q, a, a, a, st_c[0], 0)
+                _blossom(Q, a, a, b, st_c[0], 1)
+                _blossom(Q, a, b, b, st_c[0], 2)
+                _blossom(Q, b, b, b, st_c[0], 3)
+                st_t[0] = span_t0 + span_dt * a
+                st_d[0] = 0
+                top = 1
+                while top > 0:
+                    top -= 1
+                    for k in range(4):
+                        C[k, 0], C[k, 1] = st_c[top, k, 0], st_c[top, k, 1]
+                    t0 = st_t[top]
+                    depth = st_d[top]
+                    dt = base_dt * 0.5**depth
+                    split = _needs_split(C, 2.0 * PIECE_LENGTH)
+                    if split and depth < MAX_DEPTH:
+                        # de Casteljau halves; the right one goes below the left, which pops first
+                        _halve(C, st_c[top + 1], st_c[top])
+                        st_t[top], st_t[top + 1] = t0 + 0.5 * dt, t0
+                        st_d[top] = st_d[top + 1] = depth + 1
+                        top += 2
+                        continue
+                    if n == geo.shape[0]:
+                        geo, stroke = _grow(geo, stroke, n)
+                    non_simple = split and _needs_split(C, np.inf)
+                    _emit(geo, n, C, t0, dt, reach[i], non_simple)
+                    stroke[n] = i
+                    n += 1
     return geo[:n].copy(), stroke[:n].copy()
+
+
+@njit(**_JIT)
+def _pixel_span(lo, hi, n):
+    """(j0, j1): the pixels j in [0, n) whose centre j + 0.5 lies in [lo, hi] (j1 < j0 if
+    none). Clamped before the integer conversion: math.ceil and floor give int64s, which
+    overflow beyond 9.2e18."""
+    j0 = max(math.ceil(min(max(lo - 0.5, -1.0), n - 1.0)), 0)
+    j1 = min(math.floor(min(max(hi - 0.5, -1.0), n - 1.0)), n - 1)
+    return j0, j1
 
 
 @njit(**_JIT)
@@ -240,13 +343,10 @@ def _tile_range(g, r, height, width):
     """Tile range (tx0, ty0, tx1, ty1) a piece's box grown by r can touch; tx1 < tx0 if none."""
     lox, hix = g[_X0] - r, g[_X1] + r
     loy, hiy = g[_Y0] - r, g[_Y1] + r
-    if hix < 0.5 or lox > width - 0.5 or hiy < 0.5 or loy > height - 0.5:
+    if not _box_meets_canvas(lox, loy, hix, hiy, height, width):
         return 0, 0, -1, -1
-    # pixel j is reachable iff its centre j + 0.5 lies in [lo, hi]
-    jx0 = int(min(max(math.ceil(lox - 0.5), 0.0), width - 1.0))
-    jx1 = int(min(max(math.floor(hix - 0.5), -1.0), width - 1.0))
-    jy0 = int(min(max(math.ceil(loy - 0.5), 0.0), height - 1.0))
-    jy1 = int(min(max(math.floor(hiy - 0.5), -1.0), height - 1.0))
+    jx0, jx1 = _pixel_span(lox, hix, width)
+    jy0, jy1 = _pixel_span(loy, hiy, height)
     if jx1 < jx0 or jy1 < jy0:
         return 0, 0, -1, -1
     return jx0 // TILE, jy0 // TILE, jx1 // TILE, jy1 // TILE
@@ -255,7 +355,7 @@ def _tile_range(g, r, height, width):
 @njit(**_JIT)
 def _tile_reachable(g, r, tx, ty):
     """Whether the tile's centre is within reach + hull deviation + half diagonal of the chord."""
-    lim = r + g[_DEV] + ((TILE - 1) * math.sqrt(0.5) + 1e-3)
+    lim = r + g[_DEV] + TILE_CENTRE_RADIUS
     cx = (tx + 0.5) * TILE - g[_AX]
     cy = (ty + 0.5) * TILE - g[_AY]
     u = min(max((cx * g[_EX] + cy * g[_EY]) * g[_INV], 0.0), 1.0)
@@ -331,9 +431,9 @@ def _d2_at(ax, ay, bx, by, cx, cy, rx, ry, s):
 @njit(**_JIT)
 def _sampled_search(ax, ay, bx, by, cx, cy, rx, ry):
     """The best of evenly spaced samples, then bracketed Newton between its neighbours."""
-    k = _SAMPLES - 1
+    k = SEARCH_SAMPLES - 1
     best, bi = np.inf, 0
-    for i in range(_SAMPLES):
+    for i in range(SEARCH_SAMPLES):
         d2 = _d2_at(ax, ay, bx, by, cx, cy, rx, ry, i / k)
         if d2 < best:
             best, bi = d2, i
@@ -348,7 +448,7 @@ def _sampled_search(ax, ay, bx, by, cx, cy, rx, ry):
             hi = s
         else:
             lo = s
-        step = s - gd / max(h, 1e-30)
+        step = s - gd / max(h, MIN_CURVATURE)
         if h > 0 and lo <= step <= hi:
             moved = abs(step - s)
             s = step
@@ -370,7 +470,7 @@ def _tail(x):
         t = max(z - b, 0.0)
         pdf -= t * t
         cdf -= t * t * t
-    return 0.5 - _TAIL_SCALE * cdf, 3.0 * _TAIL_SCALE * pdf
+    return 0.5 - TAIL_SCALE * cdf, 3.0 * TAIL_SCALE * pdf
 
 
 @njit(**_JIT)
@@ -434,10 +534,10 @@ def _entry_distances(geo, p, x0, y0, lanes, d2_out, s_out):
         rx, ry, u = lanes[1, j], lanes[2, j], lanes[3, j]
         # start where the chord projection of the piece point is the pixel's: sigma(s) = u
         s = u
-        for _ in range(2):
+        for _ in range(SIGMA_STEPS):
             val = ((sa * s + sb) * s + sc) * s - u
             der = (3.0 * sa * s + 2.0 * sb) * s + sc
-            s = _clamp01(s - val / (der if der > 1e-6 else 1e-6))
+            s = _clamp01(s - val / (der if der > MIN_SIGMA_SLOPE else MIN_SIGMA_SLOPE))
         # plain Newton; where the curvature is negative it steps downhill by |h| instead
         new = s
         h = 1.0
@@ -445,7 +545,7 @@ def _entry_distances(geo, p, x0, y0, lanes, d2_out, s_out):
             s = new
             gd, h = _g_h(ax, ay, bx, by, cx, cy, rx, ry, s)
             ah = abs(h)
-            new = _clamp01(s - gd / (ah if ah > 1e-30 else 1e-30))
+            new = _clamp01(s - gd / (ah if ah > MIN_CURVATURE else MIN_CURVATURE))
         lanes[4, j] = new
         lanes[5, j] = _d2_at(ax, ay, bx, by, cx, cy, rx, ry, new)
         lanes[6, j] = 1.0 if (h <= 0.0) | (abs(new - s) > _TOL) else 0.0
@@ -738,10 +838,25 @@ def _backward_tiles(
 _NP_DTYPE = {torch.float32: np.float32, torch.float64: np.float64}
 
 
-def _use_torch_threads() -> None:
-    """Run the parallel kernels on as many threads as torch uses (``torch.set_num_threads``),
-    so that one setting governs both paths."""
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+@contextlib.contextmanager
+def _torch_threads():
+    """Run the parallel kernels on as many threads as torch uses (``torch.set_num_threads``), so
+    that one setting governs both paths, and leave both libraries' settings as they were.
+
+    numba's OpenMP threading layer, when it starts (at the first call that needs it in a
+    process), calls ``omp_set_num_threads(NUMBA_NUM_THREADS)`` in the libgomp torch shares:
+    that would silently set torch's thread count to numba's default. Hence torch's count is
+    read before numba is touched and put back after.
+    """
+    threads = torch.get_num_threads()
+    previous = numba.get_num_threads()  # starts the threading layer if it has not started yet
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 def _as_f64(x: torch.Tensor) -> np.ndarray:
@@ -758,18 +873,18 @@ class CompiledRenderStrokesFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, points, widths, colors, bg_color, bg_image, height, width):
-        _use_torch_threads()
         B, N = points.shape[:2]
         S = B * N
         pts = _as_f64(points.reshape(S, 4, 2))
         w = _as_f64(widths.reshape(S))
         col = _as_f64(colors.reshape(S, 4))
         reach = 0.5 * w + FILTER_RADIUS
-        geo, stroke = _split_strokes(pts, reach)
+        geo, stroke = _split_strokes(pts, reach, height, width)
         tile_start, entry = _bin_pieces(geo, stroke, reach, N, B, height, width)
         out = background_canvas(bg_color, bg_image, B, height, width)
         tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
-        _forward(geo, stroke, tile_start, entry, w, col, reach, out.numpy(), tx, ty)
+        with _torch_threads():
+            _forward(geo, stroke, tile_start, entry, w, col, reach, out.numpy(), tx, ty)
         ctx.tables = (geo, stroke, tile_start, entry)
         ctx.shape = (B, N, height, width)
         ctx.bg_kind = "image" if bg_image is not None else "color"
@@ -779,7 +894,6 @@ class CompiledRenderStrokesFunction(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        _use_torch_threads()
         points, widths, colors, bg = ctx.saved_tensors
         B, N, height, width = ctx.shape
         S = B * N
@@ -798,10 +912,11 @@ class CompiledRenderStrokesFunction(torch.autograd.Function):
         grad_w = np.zeros(S)
         grad_col = np.zeros((S, 4))
         tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
-        _backward(
-            geo, stroke, tile_start, entry, w, col, reach, bg_color, bg_image, ctx.bg_kind == "image", g_out.numpy(),
-            grad_bg.numpy(), grad_pts, grad_w, grad_col, tx, ty,
-        )  # fmt: skip
+        with _torch_threads():
+            _backward(
+                geo, stroke, tile_start, entry, w, col, reach, bg_color, bg_image, ctx.bg_kind == "image", g_out.numpy(),
+                grad_bg.numpy(), grad_pts, grad_w, grad_col, tx, ty,
+            )  # fmt: skip
 
         def back(a, shape):
             return torch.from_numpy(a).to(dtype).view(shape)

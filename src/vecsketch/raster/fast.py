@@ -39,6 +39,21 @@ NEWTON_STEPS = {torch.float32: 3, torch.float64: 6}
 SEARCH_STEPS = {torch.float32: 3, torch.float64: 8}
 #: Entries processed at once (x 16 pixels): bounds transient memory.
 CHUNK_ENTRIES = 1 << 14
+#: float32 control points beyond this |coordinate| (pixels) are rendered in float64 here, the
+#: image returned in float32 (:func:`needs_float64`): float32's spacing there, 2^-10 px, would
+#: start to show in the distances (the compiled kernels compute geometry in float64 always).
+FLOAT32_COORDINATE_LIMIT = 2.0**13
+# Shared with the compiled kernels (cpu_kernels), which run the same search one pixel at a time:
+#: Samples of the sampled search (tight pieces and unconverged candidates).
+SEARCH_SAMPLES = 9
+#: Newton steps on the chord-projection cubic sigma for the initial guess ...
+SIGMA_STEPS = 2
+#: ... whose slope is taken as at least this (sigma is increasing on a simple piece).
+MIN_SIGMA_SLOPE = 1e-6
+#: Floor of |second derivative| in the Newton steps on the distance.
+MIN_CURVATURE = 1e-30
+#: Slack (pixels) of the chord test, beyond reach + hull deviation.
+CULL_SLACK = 1e-4
 _PIX = TILE * TILE
 _PIX_BITS = _PIX.bit_length() - 1
 assert 1 << _PIX_BITS == _PIX
@@ -68,7 +83,7 @@ class _Geometry:
 
     def __init__(self, pieces: Pieces, reach: torch.Tensor):
         a, e, inv, dev = pieces.chord()
-        lim = reach[pieces.stroke] + dev + 1e-4
+        lim = reach[pieces.stroke] + dev + CULL_SLACK
         self.chord = torch.stack((a[:, 0], a[:, 1], e[:, 0], e[:, 1], inv, lim * lim), 1)
         pw = pieces.power()  # (M, 4, 2): a, b, c, d
         A, B, C = pw[:, 0], pw[:, 1], pw[:, 2]
@@ -95,8 +110,6 @@ class _Geometry:
 _A, _B, _C, _A3, _B2, _A6, _E1 = (slice(2 * i, 2 * i + 2) for i in range(7))
 _SA, _SB, _SC, _SA3, _SB2, _TIGHT = 14, 15, 16, 17, 18, 19
 _NCOEF = 20
-#: Samples of the sampled search (tight pieces and unconverged candidates).
-_SEARCH_SAMPLES = 9
 
 
 class _Rows:
@@ -141,7 +154,7 @@ def _bracketed_newton(r: _Rows, s, lo, hi, steps: int):
         up = g > 0
         hi = torch.where(up, s, hi)
         lo = torch.where(up, lo, s)
-        step = s - g / h.clamp_min(1e-30)
+        step = s - g / h.clamp_min(MIN_CURVATURE)
         ok = (h > 0) & (step >= lo) & (step <= hi)
         # a degenerate piece (c' = 0) has g = 0 and stays where it is
         s = torch.where(ok, step, torch.where(g == 0, s, 0.5 * (lo + hi)))
@@ -151,7 +164,7 @@ def _bracketed_newton(r: _Rows, s, lo, hi, steps: int):
 def _sampled_search(r: _Rows, steps: int):
     """Global search: the best of evenly spaced samples, then the bracketed Newton between its
     neighbours (which hold a local minimum of the distance, as both are no better)."""
-    k = _SEARCH_SAMPLES - 1
+    k = SEARCH_SAMPLES - 1
     grid = torch.linspace(0.0, 1.0, k + 1, dtype=r.A.dtype, device=r.A.device)
     p = torch.addcmul(r.B[..., None], r.A[..., None], grid)
     p = torch.addcmul(r.C[..., None], p, grid)
@@ -206,10 +219,10 @@ def _candidates(
     # Newton steps on the monotone cubic sigma; this absorbs uneven speed along the piece).
     s = u
     sa, sb, sc, sa3, sb2 = cf[_SA], cf[_SB], cf[_SC], cf[_SA3], cf[_SB2]
-    for _ in range(2):
+    for _ in range(SIGMA_STEPS):
         val = torch.addcmul(sc, torch.addcmul(sb, sa, s), s).mul_(s).sub_(u)
         der = torch.addcmul(sc, torch.addcmul(sb2, sa3, s), s)
-        s = torch.addcdiv(s, val, der.clamp_min_(1e-6), value=-1.0).clamp_(0.0, 1.0)
+        s = torch.addcdiv(s, val, der.clamp_min_(MIN_SIGMA_SLOPE), value=-1.0).clamp_(0.0, 1.0)
     # Plain Newton converges in a few steps from there on the usual, convex case. Where the
     # curvature is negative it steps downhill by |h| instead (no branch: torch.where costs here
     # what ten arithmetic operations do).
@@ -217,7 +230,7 @@ def _candidates(
     rows = _Rows(cf, nq)
     for i in range(steps):
         gd, h = _g_h(rows, s)
-        new = torch.addcdiv(s, gd, h.abs().clamp_min(1e-30), value=-1.0).clamp_(0.0, 1.0)
+        new = torch.addcdiv(s, gd, h.abs().clamp_min(MIN_CURVATURE), value=-1.0).clamp_(0.0, 1.0)
         if i == steps - 1:
             # not converged: concave here, or still moving (an end just reached included)
             unsure = (h <= 0) | ((new - s).abs_() > tol)
@@ -357,6 +370,17 @@ def _winners(flat: torch.Tensor, d: torch.Tensor, reach: torch.Tensor, size: int
     return (won & (d < reach)).nonzero().view(-1)
 
 
+def needs_float64(points: torch.Tensor) -> bool:
+    """Whether float32 ``points`` (..., 4, 2) reach beyond ``FLOAT32_COORDINATE_LIMIT``, so that
+    this path must compute them in float64 to agree with the reference (a curve crossing the
+    canvas from 1e9 px away would be off by tens of pixels in float32)."""
+    return (
+        points.dtype == torch.float32
+        and points.numel() > 0
+        and bool(points.detach().abs().amax() > FLOAT32_COORDINATE_LIMIT)
+    )
+
+
 class RenderStrokesFunction(torch.autograd.Function):
     """Autograd function behind :func:`vecsketch.render_strokes` (batched, validated inputs).
 
@@ -373,7 +397,7 @@ class RenderStrokesFunction(torch.autograd.Function):
         w = widths.reshape(S)
         col = colors.reshape(S, 4)
         reach = 0.5 * w + FILTER_RADIUS
-        pieces = make_pieces(pts, reach)
+        pieces = make_pieces(pts, reach, height=height, width=width)
         bins = bin_pieces(pieces, reach, N, B, height, width)
         geo = _Geometry(pieces, reach)
         flat, piece, _, _, _, d = _all_candidates(geo, bins, height, width, want_point=False)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 
 import torch
@@ -15,6 +17,10 @@ from vecsketch._checks import (
     require_tensor,
     same_device,
 )
+from vecsketch.raster.binning import TILE
+
+#: Memory assumed (bytes) where the machine's cannot be read.
+FALLBACK_MEMORY_LIMIT = 64 * 2**30
 
 
 @dataclass
@@ -51,6 +57,57 @@ class Scene:
         return self.bg_color.view(1, 3, 1, 1).expand(self.batch, 3, self.height, self.width)
 
 
+def memory_limit(device: torch.device) -> int | None:
+    """The most bytes one render may need on ``device``: a CUDA device's memory, else the
+    machine's physical memory (``FALLBACK_MEMORY_LIMIT`` where it cannot be read); None for
+    devices that hold no data ("meta")."""
+    if device.type == "meta":
+        return None
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows) or no such name
+        return FALLBACK_MEMORY_LIMIT
+
+
+def require_canvas_fits(batch: int, height: int, width: int, dtype, device) -> None:
+    """Refuse, up front, a canvas whose output alone cannot fit in memory.
+
+    Counts what every render allocates whatever the strokes: the (B, 3, H, W) output and the
+    per-tile tables (two int64 per 4x4 tile and frame: the compiled kernels' tile offsets, the
+    tensor path's tile indices are more), a lower bound on what it needs.
+    """
+    limit = memory_limit(device)
+    if limit is None:
+        return
+    output = batch * 3 * height * width * torch.finfo(dtype).bits // 8
+    tables = batch * math.ceil(height / TILE) * math.ceil(width / TILE) * 16
+    need = output + tables
+    if need > limit:
+        raise ValueError(
+            f"height x width = {height} x {width} ({batch} frame(s), {dtype}) needs at least "
+            f"{_gb(need)} GB ({_gb(output)} GB for the (B, 3, H, W) output and {_gb(tables)} GB "
+            f"for the per-tile tables), more than the {_gb(limit)} GB of memory on {device} "
+            "(the limit): render a smaller canvas or fewer frames per call"
+        )
+
+
+def _gb(n: int) -> str:
+    """Bytes as GB, 3 significant digits: 1.3e13 -> '13,000'."""
+    return f"{float(f'{n / 1e9:.3g}'):,g}"
+
+
+def _require_representable(name: str, value: float, dtype: torch.dtype) -> None:
+    """A float argument converted to the points' dtype must not become inf."""
+    top = torch.finfo(dtype).max
+    if abs(value) > top:
+        raise ValueError(
+            f"{name} = {value:.6g} is beyond the largest {dtype} ({top:.6g}), the points' "
+            "dtype; pass float64 points to use it"
+        )
+
+
 def prepare_scene(points, widths, colors, height, width, background) -> Scene:
     """Check every argument of ``render_strokes`` and bring it to batched canonical form."""
     require_tensor("points", points)
@@ -75,11 +132,13 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
     dtype, device = pts.dtype, pts.device
     height = require_positive_int("height", height)
     width = require_positive_int("width", width)
+    require_canvas_fits(B, height, width, dtype, device)
 
     # widths: float, (N,) or (B, N)
     if isinstance(widths, bool):
         raise TypeError(f"widths must be a float or a tensor, got {describe(widths)}")
     if isinstance(widths, (int, float)):
+        _require_representable("widths", float(widths), dtype)
         w = torch.full((B, N), float(widths), dtype=dtype, device=device)
     else:
         require_tensor("widths", widths)
@@ -87,6 +146,9 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
             widths = widths.to(dtype)
         require_float("widths", widths)
         same_device("widths", widths, "points", pts)
+        if widths.dtype != dtype and widths.numel():
+            big = widths.detach().abs().nan_to_num(0.0, 0.0, 0.0).amax()
+            _require_representable("widths", float(big), dtype)
         if widths.dim() == 1 and widths.shape[0] == N:
             w = widths.to(dtype).unsqueeze(0).expand(B, N)
         elif widths.dim() == 2 and tuple(widths.shape) == (B, N) and batched:

@@ -85,7 +85,8 @@ def _interval(y: torch.Tensor) -> torch.Tensor:
     return i.reshape(-1)
 
 
-def _cdf_pdf(x: torch.Tensor, want_cdf: bool = True, want_pdf: bool = False):
+def _cdf_pdf(x: torch.Tensor, want_pdf: bool = False):
+    """(K(x), k(x) or None) from the table."""
     h0, h1, h2, h3 = _tables(x.dtype, x.device)
     pos = x >= 0
     y = torch.where(pos, x, -x)  # |x| with slope +-1 at 0 too (autograd's abs has slope 0 there)
@@ -93,12 +94,11 @@ def _cdf_pdf(x: torch.Tensor, want_cdf: bool = True, want_pdf: bool = False):
     c1 = h1.index_select(0, i).view_as(y)
     c2 = h2.index_select(0, i).view_as(y)
     c3 = h3.index_select(0, i).view_as(y)
-    cdf = pdf = None
-    if want_cdf:
-        hv = torch.addcmul(c2, c3, y)
-        hv = torch.addcmul(c1, hv, y)
-        hv = torch.addcmul(h0.index_select(0, i).view_as(y), hv, y)
-        cdf = 0.5 + torch.where(pos, hv, -hv)
+    pdf = None
+    hv = torch.addcmul(c2, c3, y)
+    hv = torch.addcmul(c1, hv, y)
+    hv = torch.addcmul(h0.index_select(0, i).view_as(y), hv, y)
+    cdf = 0.5 + torch.where(pos, hv, -hv)
     if want_pdf:
         pdf = torch.addcmul(2.0 * c2, 3.0 * c3, y)
         pdf = torch.addcmul(c1, pdf, y)
@@ -108,11 +108,6 @@ def _cdf_pdf(x: torch.Tensor, want_cdf: bool = True, want_pdf: bool = False):
 def kernel_cdf(x: torch.Tensor) -> torch.Tensor:
     """``K(x)``: the kernel's cumulative distribution at ``x`` pixels; 0 below -R, 1 above R."""
     return _cdf_pdf(x)[0]
-
-
-def kernel_pdf(x: torch.Tensor) -> torch.Tensor:
-    """``k(x) = K'(x)``: the kernel density (pixels^-1), 0 outside [-R, R]."""
-    return _cdf_pdf(x, want_cdf=False, want_pdf=True)[1]
 
 
 def coverage(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -144,11 +139,6 @@ def coverage_grads(
     return (cp - cm).clamp(0.0, 1.0), kp - km, 0.5 * (kp + km)
 
 
-def reach(w: torch.Tensor | float) -> torch.Tensor | float:
-    """Distance beyond which a stroke of width ``w`` has exactly zero coverage: ``w/2 + R``."""
-    return 0.5 * w + FILTER_RADIUS
-
-
 # --- the same profile without tables or branches, for the fast path ------------------------
 #
 # On its lower tail z in [-R, 0] the cumulative distribution is a short sum of truncated powers,
@@ -156,9 +146,12 @@ def reach(w: torch.Tensor | float) -> torch.Tensor | float:
 # vanish there). The kernel is even, so K(x) = 1/2 + sign(x) (1/2 - K(-|x|)) everywhere, with
 # |x| clamped to R. Only additions, products and clamps: several times faster on CPU than the
 # table lookup above (comparisons, torch.where and gathers cost there what ten multiplications
-# do), exactly 0 and 1 outside the support, and equal to the table to rounding.
-_TAIL_SCALE = 1.0 / (6.0 * math.prod(BOX_WIDTHS))
-_TAIL_BREAKS = tuple(-FILTER_RADIUS + a for a in BOX_WIDTHS)  # the breaks after b_0 = -R
+# do), exactly 0 and 1 outside the support, and equal to the table to rounding. The compiled
+# kernels (cpu_kernels._tail) evaluate the same sum with these constants.
+#: ``1 / (6 a1 a2 a3)``: the truncated powers' common factor.
+TAIL_SCALE = 1.0 / (6.0 * math.prod(BOX_WIDTHS))
+#: The lower tail's breakpoints after ``b_0 = -R``: ``-R + a_i``.
+TAIL_BREAKS = tuple(-FILTER_RADIUS + a for a in BOX_WIDTHS)
 
 
 def _tail(x: torch.Tensor):
@@ -167,12 +160,12 @@ def _tail(x: torch.Tensor):
     t = z + FILTER_RADIUS
     pdf = t * t
     cdf = pdf * t
-    for b in _TAIL_BREAKS:
+    for b in TAIL_BREAKS:
         t = (z - b).clamp_min_(0.0)
         t2 = t * t
         pdf.sub_(t2)
         cdf.sub_(t2.mul_(t))
-    return cdf.mul_(-_TAIL_SCALE).add_(0.5), pdf.mul_(3.0 * _TAIL_SCALE)
+    return cdf.mul_(-TAIL_SCALE).add_(0.5), pdf.mul_(3.0 * TAIL_SCALE)
 
 
 def _both_edges(d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
