@@ -283,11 +283,6 @@ def test_split_and_tight_decisions_agree_with_the_tensor_path(seed):
         got = torch.tensor([K._needs_split(C, max_len) for C in P.numpy()])
         assert torch.equal(got, want), (got != want).nonzero()
     assert 0 < int(want.sum()) < want.numel()
-    # The tight flag bounds the curvature |c' x c''| / |c'|^3, which is 0/0 where the speed
-    # vanishes (a zero step) and rounding noise on a straight line: there its decision rests on
-    # how the power basis is rounded (torch's batched einsum, the loops' explicit sums), and
-    # either is exact (tight only means a more careful search). Compared on the others.
-    P = P[(torch.arange(P.shape[0]) % 8)[:, None].ne(torch.tensor([2, 3, 6])).all(1)]
     g = torch.Generator().manual_seed(seed)
     reach = 10.0 ** (torch.rand(P.shape[0], generator=g, dtype=F64) * 6 - 2)
     non_simple = torch.rand(P.shape[0], generator=g) < 0.2

@@ -33,14 +33,6 @@ __all__ = [
     "closest_point",
 ]
 
-# Bernstein -> power basis: c(t) = a t^3 + b t^2 + c t + d, rows are (a, b, c, d).
-_TO_POWER = (
-    (-1.0, 3.0, -3.0, 1.0),
-    (3.0, -6.0, 3.0, 0.0),
-    (-3.0, 3.0, 0.0, 0.0),
-    (1.0, 0.0, 0.0, 0.0),
-)
-
 
 def _check_curves(points: torch.Tensor, name: str = "points") -> torch.Tensor:
     require_tensor(name, points)
@@ -79,8 +71,13 @@ def power_coefficients(points: torch.Tensor) -> torch.Tensor:
         (..., 4, 2) rows ``(a, b, c, d)`` with ``c(t) = a t^3 + b t^2 + c t + d``.
     """
     _check_curves(points)
-    m = torch.tensor(_TO_POWER, dtype=points.dtype, device=points.device)
-    return torch.einsum("ij,...jk->...ik", m, points)
+    # Elementwise, in the compiled kernels' order: a matrix product (einsum) rounds differently
+    # with the batch size, and a frame must render the same alone as in a batch.
+    p0, p1, p2, p3 = points.unbind(-2)
+    a = -p0 + 3.0 * p1 - 3.0 * p2 + p3
+    b = 3.0 * p0 - 6.0 * p1 + 3.0 * p2
+    c = 3.0 * (p1 - p0)
+    return torch.stack((a, b, c, p0), dim=-2)
 
 
 def evaluate(points: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
