@@ -469,6 +469,29 @@ def test_far_axis_aligned_lines_match_the_reference(
     torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
 
 
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 8.0),
+    dtype=st.sampled_from([F32, F64]),
+)
+def test_far_slanted_lines_match_the_reference(seed, exponent, dtype):
+    """Straight cubics at any angle through the canvas from 1e3..1e9 px away, compared with the
+    reference on the same values. float64 places the middle of such a curve to ~2^-53 x its
+    extent (so does the reference), hence the tolerance; float32 points this far are computed
+    in float64 (in float32 they were off by up to 1.0 per pixel at 1e9)."""
+    g = torch.Generator().manual_seed(seed)
+    centre = torch.rand(2, generator=g, dtype=F64) * torch.tensor([_WB, _HB], dtype=F64)
+    angle = float(torch.rand((), generator=g)) * math.pi
+    extent = 10.0 ** (exponent + float(torch.rand((), generator=g)))
+    t = (torch.rand(4, generator=g, dtype=F64) * 2 - 1).sort().values
+    t[0], t[3] = -1.0, 1.0
+    P = centre + extent * t[:, None] * torch.tensor([math.cos(angle), math.sin(angle)], dtype=F64)
+    P = P[None].to(dtype)
+    out = render_strokes(P, 2.0, height=_HB, width=_WB, background=0.3)
+    ref = render_strokes_reference(P.double(), 2.0, height=_HB, width=_WB, background=0.3)
+    torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype] + 1e-14 * extent, rtol=0)
+
+
 @pytest.mark.parametrize("dtype", [F32, F64])
 @pytest.mark.parametrize("vertical", [False, True])
 def test_line_from_far_outside_crosses_the_canvas(dtype, vertical):

@@ -8,7 +8,7 @@ import os
 import torch
 
 from vecsketch.raster.fast import RenderStrokesFunction, needs_float64
-from vecsketch.raster.inputs import prepare_scene
+from vecsketch.raster.inputs import prepare_scene, require_canvas_fits
 
 BACKENDS = ("auto", "numba", "torch")
 _log = logging.getLogger("vecsketch")
@@ -117,6 +117,9 @@ def render_strokes(
         (torch.Size([3, 48, 48]), True, True)
     """
     scene = prepare_scene(points, widths, colors, height, width, background)
+    require_canvas_fits(
+        scene.batch, scene.height, scene.width, scene.points.dtype, scene.points.device
+    )
     if scene.num_strokes == 0:
         out = scene.background_image().clone()
     else:

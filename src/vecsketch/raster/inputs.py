@@ -109,7 +109,8 @@ def _require_representable(name: str, value: float, dtype: torch.dtype) -> None:
 
 
 def prepare_scene(points, widths, colors, height, width, background) -> Scene:
-    """Check every argument of ``render_strokes`` and bring it to batched canonical form."""
+    """Check every argument of ``render_strokes`` and bring it to batched canonical form (the
+    renderers then check that the canvas fits: :func:`require_canvas_fits`)."""
     require_tensor("points", points)
     require_float("points", points)
     if points.dim() == 3:
@@ -132,7 +133,6 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
     dtype, device = pts.dtype, pts.device
     height = require_positive_int("height", height)
     width = require_positive_int("width", width)
-    require_canvas_fits(B, height, width, dtype, device)
 
     # widths: float, (N,) or (B, N)
     if isinstance(widths, bool):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from vecsketch.bezier import closest_point
-from vecsketch.raster.inputs import prepare_scene
+from vecsketch.raster.inputs import prepare_scene, require_canvas_fits
 from vecsketch.raster.profile import coverage
 
 
@@ -36,6 +36,7 @@ def render_strokes_reference(
     """
     scene = prepare_scene(points, widths, colors, height, width, background)
     B, N = scene.batch, scene.num_strokes
+    require_canvas_fits(B, height, width, scene.points.dtype, scene.points.device)
     P, w, c = scene.points, scene.widths, scene.colors
     img = scene.background_image()
     if N > 0:
