@@ -13,7 +13,7 @@ Submodules: ``bezier``, ``raster``, ``svg``, ``video``, ``flow``, ``atlas``, ``c
 
 from vecsketch.raster import render_strokes, render_strokes_reference
 from vecsketch.sketch_video import SketchVideo
-from vecsketch.sketcher import SketchConfig, VideoSketcher
+from vecsketch.sketcher import SketchConfig, StrokeAnchor, VideoSketcher
 from vecsketch.svg import load_svg, save_svg
 
 __version__ = "0.1.0"
@@ -25,6 +25,7 @@ __all__ = [
     "load_svg",
     "SketchVideo",
     "SketchConfig",
+    "StrokeAnchor",
     "VideoSketcher",
     "__version__",
 ]

@@ -37,7 +37,7 @@ from vecsketch.interrupt import InterruptFlag
 from vecsketch.raster import render_strokes
 from vecsketch.sketch_video import SketchVideo
 
-__all__ = ["SketchConfig", "VideoSketcher", "StepInfo"]
+__all__ = ["SketchConfig", "VideoSketcher", "StepInfo", "StrokeAnchor"]
 
 _DTYPES = ("float32", "float64")
 
@@ -248,6 +248,28 @@ _RESUMABLE = (
 
 
 @dataclass
+class StrokeAnchor:
+    """Strokes some frames of the clip must start from and stay close to (the overlap with the
+    previous chunk of a long clip): ``VideoSketcher.fit(clip, anchor=...)``.
+
+    Attributes:
+        frames: (K,) int64 indices into the clip of the anchored frames.
+        points: (K, N, 4, 2) their control points, pixels (N = ``num_strokes``).
+        widths: (K, N) their widths, or None. With widths, the clip's widths follow the width
+            rule scaled so that the anchored frames keep theirs on average.
+        weight: weight of the :class:`~vecsketch.losses.AnchorLoss` that holds them (per pixel).
+
+    The strokes of every other frame start from the last anchored frame's, carried along the
+    motion; re-anchoring is off (a moved stroke would no longer be the previous chunk's).
+    """
+
+    frames: torch.Tensor
+    points: torch.Tensor
+    widths: torch.Tensor | None = None
+    weight: float = 1.0
+
+
+@dataclass
 class StepInfo:
     """What a callback sees after every optimisation step."""
 
@@ -314,7 +336,7 @@ class VideoSketcher:
         self._semantic = semantic
         self._consistency = consistency
         self.extra_losses = dict(extra_losses or {})
-        reserved = {"semantic", "consistency", "motion", "region", "shape"}
+        reserved = {"semantic", "consistency", "motion", "region", "shape", "anchor"}
         for name, item in self.extra_losses.items():
             if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], SketchLoss)):
                 raise TypeError(
@@ -443,7 +465,7 @@ class VideoSketcher:
         alpha = torch.stack([atlas.alpha(t) for t in range(len(clip))])
         return region_from_alpha(alpha)
 
-    def _initialise(self, frames, masks, atlas, motion, generator):
+    def _initialise(self, frames, masks, atlas, motion, generator, anchor=None):
         from vecsketch.init import (
             cross_frame_init,
             framewise_init,
@@ -458,6 +480,17 @@ class VideoSketcher:
         if c.frame_wise:
             points = framewise_init(frames, c.num_strokes, **kw)
             source = None
+        elif anchor is not None:
+            # the previous chunk's strokes, carried from the last anchored frame to the others
+            last = int(anchor.frames[-1])
+            src = anchor.points[-1].to(frames)
+            src_frames = torch.full((src.shape[0],), last, dtype=torch.long, device=frames.device)
+            if motion is not None:
+                points, _ = track_strokes(src, src_frames, motion)
+            else:
+                points = src[None].expand(frames.shape[0], -1, -1, -1).clone()
+            points[anchor.frames.to(frames.device)] = anchor.points.to(frames)
+            source = (src, src_frames)
         else:
             src, src_frames, points = cross_frame_init(frames, c.num_strokes, **kw)
             if motion is not None:
@@ -474,6 +507,11 @@ class VideoSketcher:
             widths = torch.full(
                 points.shape[:2], float(c.width), dtype=points.dtype, device=points.device
             )
+        if anchor is not None and anchor.widths is not None:
+            idx = anchor.frames.to(points.device)
+            given = anchor.widths.to(widths)
+            widths = widths * (given.mean() / widths[idx].mean().clamp(min=1e-12))
+            widths[idx] = given
         return points.detach(), widths.detach(), source
 
     def _losses(self, clip, atlas, motion, region):
@@ -520,6 +558,7 @@ class VideoSketcher:
         checkpoint_dir: str | os.PathLike | None = None,
         resume: bool = False,
         callback: Callback | None = None,
+        anchor: StrokeAnchor | None = None,
     ) -> SketchVideo:
         """Sketch ``clip`` (a :class:`~vecsketch.video.Clip`).
 
@@ -533,6 +572,8 @@ class VideoSketcher:
             resume: continue from the checkpoint in ``checkpoint_dir``; a finished run returns
                 its result at once.
             callback: called with a :class:`StepInfo` after every step.
+            anchor: a :class:`StrokeAnchor`: strokes some frames start from and are held to
+                (the overlap with the previous chunk of a long clip).
         Returns:
             a :class:`~vecsketch.SketchVideo` (CPU tensors) whose ``meta`` holds the config,
             the loss terms that ran, the loss history and timings.
@@ -547,6 +588,8 @@ class VideoSketcher:
         if not isinstance(clip, Clip):
             raise TypeError(f"clip must be a vecsketch.video.Clip, got {describe(clip)}")
         c = self.config
+        if anchor is not None:
+            anchor = _check_anchor(anchor, c, len(clip), c.frame_wise)
         group = resolve_process_group(self.process_group)
         self.rank, self.world_size = rank_world(group)
         lead = self.rank == 0  # the process that writes files and shows progress
@@ -591,7 +634,7 @@ class VideoSketcher:
             t0 = time.perf_counter()
             g_init = torch.Generator(device=device).manual_seed(c.seed)
             points, widths, source = self._initialise(
-                frames, masks, atlas, motion if c.track_init else None, g_init
+                frames, masks, atlas, motion if c.track_init else None, g_init, anchor
             )
             if self.world_size > 1:  # every process starts from rank 0's strokes
                 points, widths = _broadcast(group, points), _broadcast(group, widths)
@@ -607,6 +650,11 @@ class VideoSketcher:
         self.history = list(state["history"])
 
         terms = self._losses(clip, atlas, motion, self._region_masks(clip, atlas))
+        if anchor is not None:
+            from vecsketch.losses import AnchorLoss
+
+            terms["anchor"] = (AnchorLoss(anchor.frames, anchor.points.to(device, dtype)),
+                               float(anchor.weight))  # fmt: skip
         state["losses"] = {name: dict(loss=type(loss).__qualname__, weight=w)
                            for name, (loss, w) in terms.items()}  # fmt: skip
         if not lead:
@@ -623,7 +671,9 @@ class VideoSketcher:
             opt.load_state_dict(state["optimizer"])
 
         contours = None
-        wants_reanchor = motion is not None and c.reanchor_every > 0 and c.reanchor_fraction > 0
+        wants_reanchor = (
+            motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
+        )
         if wants_reanchor or c.visibility:
             contours = _Contours(targets, masks)
         reanchor = None
@@ -820,6 +870,27 @@ class _Reanchor:
                         buf[:, idx] = 0
         self.log.append(dict(step=step, moved=res.replaced.tolist()))
         return int(res.replaced.numel())
+
+
+def _check_anchor(anchor: object, config: SketchConfig, num_frames: int, frame_wise: bool):
+    if not isinstance(anchor, StrokeAnchor):
+        raise TypeError(f"anchor must be a StrokeAnchor, got {describe(anchor)}")
+    if frame_wise:
+        raise ValueError("anchor is for temporally coherent sketches, not frame_wise=True")
+    fr = anchor.frames
+    if not isinstance(fr, torch.Tensor) or fr.dim() != 1 or fr.numel() == 0 or fr.dtype.is_floating_point:
+        raise ValueError(f"anchor.frames must be a non-empty (K,) integer tensor, got {describe(fr)}")
+    if int(fr.min()) < 0 or int(fr.max()) >= num_frames:
+        raise ValueError(f"anchor.frames must index the clip's {num_frames} frames, got {fr.tolist()}")
+    want = (fr.numel(), config.num_strokes, 4, 2)
+    if not isinstance(anchor.points, torch.Tensor) or tuple(anchor.points.shape) != want:
+        raise ValueError(f"anchor.points must have shape {want}, got {describe(anchor.points)}")
+    if anchor.widths is not None and (
+        not isinstance(anchor.widths, torch.Tensor) or tuple(anchor.widths.shape) != want[:2]
+    ):
+        raise ValueError(f"anchor.widths must have shape {want[:2]}, got {describe(anchor.widths)}")
+    _require_number("anchor.weight", anchor.weight, positive=False)
+    return anchor
 
 
 class _StopRequest:

@@ -15,6 +15,7 @@ Every loss is called as ``loss(points=..., rendered=..., targets=..., frames=...
 ``loss(LossContext(...))`` and returns a scalar tensor (see :mod:`vecsketch.losses.base`).
 """
 
+from vecsketch.losses.anchor import AnchorLoss
 from vecsketch.losses.atlas import ConsistencyLoss, WarmupLoss, map_points
 from vecsketch.losses.augment import (
     AugmentParams,
@@ -51,6 +52,7 @@ __all__ = [
     "distance_to_region",
     "region_from_alpha",
     "StrokeShapeLoss",
+    "AnchorLoss",
     "AugmentParams",
     "draw_augment_params",
     "apply_augment",
