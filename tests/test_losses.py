@@ -638,3 +638,41 @@ def test_atlas_losses_with_a_layered_atlas():
         loss(points=warmup(points, atlas.map_foreground, src, frames, steps=60, progress=False))
     )
     assert after < 0.5 * before
+
+
+def test_semantic_non_square_frames_follow_clip_preprocessing():
+    """CLIP resizes the short side and centre-crops; "squash" distorts to a square instead."""
+    tower = TinyResNetTower()  # input resolution 32
+    g = torch.Generator().manual_seed(5)
+    wide = torch.rand(1, 3, 40, 80, generator=g)  # 1:2 frames
+    sk = torch.rand(1, 3, 40, 80, generator=g)
+    seen = {}
+    for mode in ("clip", "squash"):
+        loss = SemanticLoss(tower, num_augs=0, embedding_weight=0.0, resize=mode)
+        seen[mode] = float(loss(rendered=sk, targets=wide))
+    import torch.nn.functional as F
+
+    from vecsketch.losses import clip_normalize
+
+    def direct(a, b):
+        fa = tower.forward_features(clip_normalize(a), ["layer2", "layer3"])
+        fb = tower.forward_features(clip_normalize(b), ["layer2", "layer3"])
+        return float(sum((fa[k] - fb[k]).square().mean() for k in ("layer2", "layer3")))
+
+    def clip_way(x):  # short side 40 -> 32: 32 x 64, then the centre 32 x 32
+        y = F.interpolate(x, size=(32, 64), mode="bilinear", align_corners=False, antialias=True)
+        return y[..., :, 16:48]
+
+    def squash(x):
+        return F.interpolate(x, size=(32, 32), mode="bilinear", align_corners=False, antialias=True)
+
+    assert seen["clip"] == pytest.approx(direct(clip_way(sk), clip_way(wide)), rel=1e-5)
+    assert seen["squash"] == pytest.approx(direct(squash(sk), squash(wide)), rel=1e-5)
+    assert seen["clip"] != pytest.approx(seen["squash"], rel=1e-3)
+    # square frames are the same either way
+    sq, sq2 = torch.rand(1, 3, 48, 48, generator=g), torch.rand(1, 3, 48, 48, generator=g)
+    a = SemanticLoss(tower, num_augs=0, resize="clip")(rendered=sq, targets=sq2)
+    b = SemanticLoss(tower, num_augs=0, resize="squash")(rendered=sq, targets=sq2)
+    assert float(a) == pytest.approx(float(b), rel=1e-6)
+    with pytest.raises(ValueError, match="resize"):
+        SemanticLoss(tower, resize="stretch")

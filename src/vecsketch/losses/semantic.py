@@ -134,7 +134,13 @@ class SemanticLoss(SketchLoss):
     optionally ``frames`` (B,) int64 (their frame indices; default ``0 .. B-1``; the cache is
     keyed by them). If B > ``frames_per_step`` a random subset of that many frames is used; to
     render only those, pick them first with :meth:`sample_frames` and pass them as ``frames``.
-    Images are resized (bilinear, antialiased) to the tower's square input resolution.
+    Images are brought to the tower's square input resolution r as CLIP's own preprocessing
+    does (``resize="clip"``: the short side resized to r, bilinear and antialiased, then the
+    centre r x r cropped - the published towers were trained on that), or squashed to r x r
+    (``resize="squash"``: the whole frame seen, its aspect distorted). Square frames (the
+    paper's 224 x 224 crop) are the same either way. With ``"clip"`` strokes outside the
+    centre square of a wide frame get no semantic gradient: crop the clip to a square first
+    (``load_clip(..., crop="mask")``) to keep the whole object in view.
 
     Args:
         tower: a CLIP image tower (``vecsketch.clip``) or any module with the same interface.
@@ -157,6 +163,8 @@ class SemanticLoss(SketchLoss):
         cache_targets: cache target features where that is valid (never changes the value).
         freeze_tower: call ``tower.requires_grad_(False)`` (backward then skips weight grads).
         generator: a CPU ``torch.Generator`` for the frame subset and augmentation draws.
+        resize: ``"clip"`` (short side to the input resolution, centre crop: CLIP's
+            preprocessing, the default) or ``"squash"`` (resize to a square, aspect distorted).
     """
 
     requires = ("rendered", "targets")
@@ -180,9 +188,13 @@ class SemanticLoss(SketchLoss):
         cache_targets: bool = True,
         freeze_tower: bool = True,
         generator: torch.Generator | None = None,
+        resize: str = "clip",
     ) -> None:
         super().__init__()
         tower = _check_tower(tower)
+        if resize not in ("clip", "squash"):
+            raise ValueError(f"resize must be 'clip' or 'squash', got {resize!r}")
+        self.resize = resize
         self.__dict__["tower"] = tower  # by reference: not a submodule (see the docstring)
         self.layer_weights = _resolve_layer_weights(tower, layer_weights)
         if distance not in ("l1", "l2"):
@@ -292,12 +304,21 @@ class SemanticLoss(SketchLoss):
 
     def _resize(self, images: torch.Tensor) -> torch.Tensor:
         r = self.resolution
-        if tuple(images.shape[-2:]) == (r, r):
+        h, w = images.shape[-2:]
+        if (h, w) == (r, r):
             return images
-        down = images.shape[-1] > r or images.shape[-2] > r
-        return F.interpolate(
-            images, size=(r, r), mode="bilinear", align_corners=False, antialias=down
-        )
+        if self.resize == "squash":
+            size = (r, r)
+        else:  # CLIP: the short side to r (rounding the long one), then the centre crop
+            s = r / min(h, w)
+            size = (max(r, round(h * s)), max(r, round(w * s)))
+        down = size[0] < h or size[1] < w
+        out = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=down)
+        if out.shape[-2:] != (r, r):
+            top = (out.shape[-2] - r) // 2
+            left = (out.shape[-1] - r) // 2
+            out = out[..., top : top + r, left : left + r]
+        return out
 
     def _features(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         feats = self.tower.forward_features(clip_normalize(images), self.layers)
