@@ -1,25 +1,37 @@
 """Video benchmark: our sketches against frame-wise sketching and Canny edges, and step cost.
 
-    python benchmarks/bench_video.py                     # synthetic clip + blackswan (~30 min)
-    python benchmarks/bench_video.py --clips synthetic --quick --json out/video.json
-    python benchmarks/bench_video.py --step-cost-only    # per-step time/memory at 49 x 64 x 224
+    python benchmarks/bench_video.py --json out/video.json --sheets docs/images   # all 5 clips
+    python benchmarks/bench_video.py --clips dog --quick                          # minutes
+    python benchmarks/bench_video.py --step-cost-only --json out/step.json        # issue 11.1
 
-Methods, all in the same run:
-  ours       VideoSketcher: atlas, cross-frame initialisation, warm-up, width rule, consistency
-  frame-wise the same optimiser with no atlas: independent initialisation per frame, consistency
-             weight 0 ("frame-wise CLIPasso")
+Clips: the synthetic clip (24 frames, 128 x 128, exact ground-truth motion), and the DAVIS clips of
+../shared/data at the paper's crop (``crop="mask", size=224``, 50 frames): blackswan (easy) and
+dog, horsejump-high, dance-twirl (hard motion).
+
+Methods, all in the same run and with one fixed budget (the library's defaults,
+``SketchConfig()``; printed with the results):
+  ours       VideoSketcher: atlas, tracked cross-frame initialisation, atlas and flow-chain
+             consistency, object region, stroke prior, re-anchoring, visibility
+  frame-wise the same settings with frame_wise=True: no atlas, no motion, independent
+             initialisation per frame, no temporal terms ("frame-wise CLIPasso")
+  paper      the paper's method as published (SketchConfig.paper(): copies warmed up through
+             the atlas, 200 L_semantic + 3 L_consistency, constant lr 1), same budget
   canny      Canny edges of every frame (inside the dilated mask)
 
-Metrics (vecsketch.metrics, docs/metrics.md): flicker (sketch t+1 against sketch t warped by the
-motion: ground truth on the synthetic clip, optical flow on blackswan), stroke jitter, symmetric
-chamfer distance to the object's Canny edges. Target: flicker >= 3x lower than frame-wise at a
-chamfer within 20 % of it.
+Metrics (vecsketch.metrics, docs/metrics.md): flicker, stroke jitter (against the object's motion:
+ground truth on the synthetic clip, DIS optical flow on DAVIS; "jitter fb" re-measures it against
+Farneback flow, which the method never sees), chamfer distance and edge recall against the
+object's Canny edges, on-object share of the ink (mask grown by 8 px, worst frame).
 
-Step cost: time and peak memory of one optimisation step for 49 frames x 64 strokes at 224x224
-(the reference code's setting), split into render, semantic loss, atlas (consistency) and
-backward, for our CPU default (edge loss, 4 frames per step) and for the reference setting
-(RN101, plain + 4 augmented views; random weights: the cost is the same), measured at 2 frames
-per step and extrapolated to the reference's 22 (at 22 it needs ~19 GB; see docs/method.md).
+Targets (issue 10), per clip: flicker >= 3x lower than frame-wise and <= Canny's; jitter mean and
+median <= 1.5 px; on-object >= 97 % in the worst frame; chamfer <= 1.1 x frame-wise; edge recall
+>= 0.9 x frame-wise; the whole run of ours (atlas included) within 20 minutes.
+
+Step cost (issue 11.1): one optimisation step at the reference setting - 49 frames x 64 strokes
+at 224 x 224, RN101 (random weights: the same cost as the real ones), plain + 4 augmented views,
+22 frames per step - evaluated in chunks of ``--chunk`` frames, each setting in its own process
+(peak RSS), beside the unchunked 2-frame step: peak memory, seconds per step, and the ratio of the
+chunked step to the sum of its chunks' unchunked times.
 """
 
 from __future__ import annotations
@@ -28,6 +40,7 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 import warnings
@@ -41,129 +54,191 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_raster import PeakRSS  # noqa: E402
 
+CLIPS = ("synthetic", "blackswan", "dog", "horsejump-high", "dance-twirl")
+COLUMNS = ("flicker", "jitter", "jitter_median", "jitter_fb", "chamfer", "edge_recall",
+           "on_object", "on_object_worst", "seconds", "peak_mb")  # fmt: skip
+BUDGET_S = 20 * 60
 
-def _clip(name: str, quick: bool):
+
+def load(name: str, quick: bool):
     from vecsketch.data import shared_data_path, synthetic_clip
     from vecsketch.video import load_clip
 
     if name == "synthetic":
         return synthetic_clip(frames=12 if quick else 24, size=96 if quick else 128)
-    if name == "blackswan":
-        root = shared_data_path("blackswan")
-        return load_clip(root / "frames", masks=root / "masks", crop="mask", size=224,
-                         max_frames=12 if quick else 50)  # fmt: skip
-    raise SystemExit(f"unknown clip {name!r}")
+    if name not in CLIPS:
+        raise SystemExit(f"unknown clip {name!r}; choose from {CLIPS}")
+    root = shared_data_path(name)
+    return load_clip(root / "frames", masks=root / "masks", crop="mask", size=224,
+                     max_frames=16 if quick else 50)  # fmt: skip
 
 
-def _settings(name: str, quick: bool):
-    """Per-clip budgets; blackswan's fit the issue's 20 minutes on 2 CPU cores (ours + baseline)."""
+def settings(quick: bool, steps: int | None):
+    from vecsketch import SketchConfig
+
+    cfg = SketchConfig(progress=False)
     if quick:
-        return dict(num_strokes=16, steps=40, warmup_steps=60), 40.0
-    if name == "synthetic":
-        return dict(num_strokes=32, steps=300, warmup_steps=150), 120.0
-    return dict(num_strokes=64, steps=300, warmup_steps=300), 480.0
+        cfg = cfg.replace(num_strokes=24, steps=60, atlas_steps=400)
+    if steps:
+        cfg = cfg.replace(steps=steps)
+    return cfg
+
+
+def verdict(ours: dict, base: dict, canny: dict, ours_seconds: float) -> dict:
+    """Each target of issue 10: (value, target, met)."""
+    ratio = base["flicker"] / max(ours["flicker"], 1e-12)
+    out = {
+        "flicker >= 3x lower than frame-wise": (ratio, 3.0, ratio >= 3.0),
+        "flicker <= Canny's": (ours["flicker"], canny["flicker"], ours["flicker"] <= canny["flicker"]),
+        "jitter mean <= 1.5 px": (ours["jitter"], 1.5, ours["jitter"] <= 1.5),
+        "jitter median <= 1.5 px": (ours["jitter_median"], 1.5, ours["jitter_median"] <= 1.5),
+        "on-object worst frame >= 97 %": (ours["on_object_worst"], 0.97, ours["on_object_worst"] >= 0.97),
+        "chamfer <= 1.1 x frame-wise": (ours["chamfer"] / base["chamfer"], 1.1,
+                                        ours["chamfer"] <= 1.1 * base["chamfer"]),
+        "edge recall >= 0.9 x frame-wise": (ours["edge_recall"] / base["edge_recall"], 0.9,
+                                            ours["edge_recall"] >= 0.9 * base["edge_recall"]),
+        "ours with its atlas within 20 min": (ours_seconds, BUDGET_S, ours_seconds <= BUDGET_S),
+    }  # fmt: skip
+    return {k: dict(value=float(v), target=float(t), met=bool(m)) for k, (v, t, m) in out.items()}
+
+
+def contact_sheet(clip, videos, path: Path) -> None:
+    """Rows: first, middle, last frame; columns: input | ours | frame-wise."""
+    from vecsketch.export import render
+    from vecsketch.video import write_image
+
+    t = clip.num_frames
+    idx = sorted({0, t // 2, t - 1})
+    cols = [clip.frames[idx]] + [render(v, idx).to(clip.frames.dtype) for v in videos]
+    h, w, gap = clip.height, clip.width, 4
+    sheet = torch.ones(3, len(idx) * (h + gap) - gap, len(cols) * (w + gap) - gap)
+    for r in range(len(idx)):
+        for c, col in enumerate(cols):
+            sheet[:, r * (h + gap) : r * (h + gap) + h, c * (w + gap) : c * (w + gap) + w] = col[r]
+    write_image(path, sheet)
 
 
 def run_clip(name: str, args) -> dict:
     from vecsketch import SketchConfig, VideoSketcher
     from vecsketch.atlas import AtlasConfig, fit_atlas
-    from vecsketch.metrics import canny_sketch, default_motion, evaluate, format_table
-
-    clip = _clip(name, args.quick)
-    sketch_kw, atlas_seconds = _settings(name, args.quick)
-    if args.steps:
-        sketch_kw["steps"] = args.steps
-    if args.atlas_seconds:
-        atlas_seconds = args.atlas_seconds
-    print(
-        f"\n== {name}: {clip.num_frames} frames {clip.height}x{clip.width}, {sketch_kw}", flush=True
+    from vecsketch.flow import compute_flow
+    from vecsketch.metrics import (
+        canny_sketch,
+        default_motion,
+        evaluate,
+        format_table,
+        motion_from_flow,
+        stroke_jitter,
     )
+
+    clip = load(name, args.quick)
+    cfg = settings(args.quick, args.steps)
+    print(f"\n== {name}: {clip.num_frames} frames {clip.height}x{clip.width}", flush=True)
     motion = default_motion(clip)
-    rows, timings = [], {}
-
-    t = time.perf_counter()
-    atlas = fit_atlas(
-        clip, AtlasConfig.default(), max_seconds=atlas_seconds, progress=not args.quiet
-    )
-    timings["atlas_s"] = time.perf_counter() - t
-    timings["atlas_psnr"] = float(atlas.psnr(clip).mean())
-    for method, frame_wise in (("ours", False), ("frame-wise", True)):
-        cfg = SketchConfig(
-            **sketch_kw, frame_wise=frame_wise, progress=not args.quiet, seed=args.seed
-        )
+    independent = None
+    if clip.foreground_affine is None:  # real clips: re-measure jitter against another flow
+        independent = motion_from_flow(compute_flow(clip, method="farneback"), clip.masks)
+    rows, videos, timings = [], [], {}
+    with PeakRSS() as mem:
         t = time.perf_counter()
-        video = VideoSketcher(cfg).fit(clip, atlas=None if frame_wise else atlas)
-        timings[f"{method}_s"] = time.perf_counter() - t
-        rows.append({"method": method, **evaluate(video, clip, motion=motion)})
+        atlas = fit_atlas(clip, AtlasConfig.from_preset(cfg.atlas_preset, seed=cfg.seed),
+                          steps=cfg.atlas_steps, max_seconds=cfg.atlas_seconds, progress=False)  # fmt: skip
+        timings["atlas_s"] = time.perf_counter() - t
+    timings["atlas_psnr"] = float(atlas.psnr(clip).mean())
+    timings["atlas_peak_mb"] = mem.mb
+    paper = SketchConfig.paper(**{k: getattr(cfg, k) for k in ("num_strokes", "steps", "progress")})
+    methods = [("ours", cfg), ("frame-wise", cfg.replace(frame_wise=True))]
+    if not args.no_paper:
+        methods.append(("paper", paper))
+    for method, method_cfg in methods:
+        with PeakRSS() as mem:
+            t = time.perf_counter()
+            video = VideoSketcher(method_cfg).fit(clip, atlas=None if method_cfg.frame_wise else atlas)
+            seconds = time.perf_counter() - t
+        row = {"method": method, **evaluate(video, clip, motion=motion), "seconds": seconds,
+               "peak_mb": mem.mb}  # fmt: skip
+        if independent is not None:
+            row["jitter_fb"] = stroke_jitter(video.points, motion=independent, masks=clip.masks).mean
+        rows.append(row)
+        videos.append(video)
         if args.save:
             video.save(Path(args.save) / f"{name}_{method}.npz")
+    canny = {"method": "canny", **evaluate(canny_sketch(clip), clip, motion=motion)}
+    rows.append(canny)
+    print(format_table(rows, columns=[c for c in COLUMNS if any(c in r for r in rows)]))
+    ours_total = timings["atlas_s"] + rows[0]["seconds"]
+    checks = verdict(rows[0], rows[1], canny, ours_total)
+    for k, v in checks.items():
+        print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {v['value']:.4g} (target {v['target']:.4g})")
+    print("  times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    if args.sheets:
+        path = Path(args.sheets) / f"video_{name}.png"
+        contact_sheet(clip, videos[:2], path)
+        print(f"  contact sheet: {path}")
+    return dict(clip=name, frames=clip.num_frames, size=[clip.height, clip.width],
+                settings=cfg.to_dict(), rows=rows, timings=timings, targets=checks,
+                all_met=all(v["met"] for v in checks.values()))  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- step cost
+
+_STEP_WORKER = r"""
+import json, os, sys, time
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, {src!r}); sys.path.insert(0, {bench!r})
+import torch
+torch.set_num_threads({threads})
+from bench_raster import PeakRSS
+from vecsketch import SketchConfig, VideoSketcher
+from vecsketch.atlas import AtlasConfig, LayeredAtlas
+from vecsketch.clip import create_visual
+from vecsketch.data import synthetic_clip
+from vecsketch.losses import SemanticLoss
+frames, chunk, views = {frames}, {chunk}, {views}
+clip = synthetic_clip(frames=49, size=224)
+atlas = LayeredAtlas(AtlasConfig.default(), 224, 224, 49).eval()  # costs what a trained one does
+tower = create_visual("RN101")
+semantic = SemanticLoss.reference(tower, frames_per_step=None, num_augs=views - 1)
+cfg = SketchConfig(num_strokes=64, steps=1, warmup_steps=0, frames_per_step=frames,
+                   frames_per_chunk=chunk, progress=False, reanchor_every=0, visibility=False)
+sk = VideoSketcher(cfg, semantic=semantic)
+with PeakRSS() as mem:
     t = time.perf_counter()
-    rows.append({"method": "canny", **evaluate(canny_sketch(clip), clip, motion=motion)})
-    timings["canny_s"] = time.perf_counter() - t
-    print(format_table(rows))
-    ours, base = rows[0], rows[1]
-    ratio = base["flicker"] / max(ours["flicker"], 1e-12)
-    fid = ours["chamfer"] / max(base["chamfer"], 1e-12)
-    verdict = dict(
-        flicker_ratio=ratio,
-        chamfer_ratio=fid,
-        flicker_target_met=bool(ratio >= 3.0),
-        fidelity_target_met=bool(fid <= 1.2),
-    )
-    print(f"flicker: frame-wise / ours = {ratio:.2f} ({'MET' if ratio >= 3 else 'MISS'} >= 3x); "
-          f"chamfer: ours / frame-wise = {fid:.2f} ({'MET' if fid <= 1.2 else 'MISS'} within 20 %)")  # fmt: skip
-    print("times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
-    return dict(clip=name, frames=clip.num_frames, size=[clip.height, clip.width], settings=sketch_kw,
-                rows=rows, timings=timings, **verdict)  # fmt: skip
+    sk.fit(clip, atlas=atlas)
+    wall = time.perf_counter() - t
+st = {{k[5:-8]: v for k, v in sk.timings.items() if k.startswith("step_")}}
+print(json.dumps(dict(frames=frames, chunk=chunk, views=views, step_s=sum(st.values()),
+                      peak_mb=mem.mb, fit_s=wall, **{{f"{{k}}_s": v for k, v in st.items()}})))
+"""
 
 
 def step_cost(args) -> list[dict]:
-    """One optimisation step at the reference setting's size: 49 frames x 64 strokes at 224."""
-    from vecsketch import SketchConfig, VideoSketcher
-    from vecsketch.atlas import AtlasConfig, LayeredAtlas
-    from vecsketch.clip import create_visual
-    from vecsketch.data import synthetic_clip
-    from vecsketch.losses import SemanticLoss
-
-    clip = synthetic_clip(frames=49, size=224)
-    # an untrained atlas costs what a trained one costs (the same networks)
-    atlas = LayeredAtlas(AtlasConfig.default(), 224, 224, 49).eval()
-    # (label, semantic loss, config, frames per step to extrapolate the measured step to)
-    setups = [("cpu default (edge loss, 4 frames/step)", None, dict(frames_per_step=4), None)]
-    if not args.quick:
-        tower = create_visual("RN101")
-        # 22 frames x 5 views of RN101 need ~19 GB of autograd graph (docs/method.md): measure
-        # 2 frames a step and extrapolate the per-frame terms linearly to the reference's 22.
-        setups.append(("reference (RN101, 5 views), 2 frames/step", SemanticLoss.reference(tower),
-                       dict(frames_per_step=2), 22))  # fmt: skip
+    """Each setting in a fresh process: its peak RSS is its own."""
+    here = Path(__file__).resolve()
+    src, bench = str(here.parents[1] / "src"), str(here.parent)
+    setups = [(2, None), (22, args.chunk)] if not args.quick else [(2, None), (4, 2)]
     out = []
-    for label, semantic, kw, extrapolate_to in setups:
-        cfg = SketchConfig(num_strokes=64, steps=2, warmup_steps=0, progress=False, **kw)
-        sk = VideoSketcher(cfg, semantic=semantic)
-        with PeakRSS() as mem:
-            t = time.perf_counter()
-            sk.fit(clip, atlas=atlas)
-            wall = time.perf_counter() - t
-        st = {k[5:-8]: v for k, v in sk.timings.items() if k.startswith("step_")}
-        row = dict(
-            setting=label,
-            step_s=sum(st.values()),
-            peak_mb=mem.mb,
-            fit_s=wall,
-            **{f"{k}_s": v for k, v in st.items()},
-        )
-        if extrapolate_to:
-            per_frame = (st["render"] + st["semantic"] + st["backward"]) / kw["frames_per_step"]
-            row[f"extrapolated_{extrapolate_to}_frames_step_s"] = (
-                extrapolate_to * per_frame + st["consistency"] + st["optimizer"]
-            )
+    for frames, chunk in setups:
+        code = _STEP_WORKER.format(src=src, bench=bench, threads=args.threads, frames=frames,
+                                   chunk=chunk, views=5)  # fmt: skip
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"step-cost worker failed:\n{proc.stderr[-3000:]}")
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
         out.append(row)
-        print(f"{label:<45} step {row['step_s']:.3f} s (render {st['render']:.3f}, semantic {st['semantic']:.3f}, "
-              f"atlas/consistency {st['consistency']:.3f}, backward {st['backward']:.3f}), "
-              f"peak {mem.mb:.0f} MB", flush=True)  # fmt: skip
-        if extrapolate_to:
-            est = row[f"extrapolated_{extrapolate_to}_frames_step_s"]
-            print(f"{'':<45} extrapolated to {extrapolate_to} frames/step: {est:.1f} s", flush=True)
+        label = f"{frames} frames x 5 views" + (f", chunks of {chunk}" if chunk else ", one chunk")
+        print(f"{label:<36} step {row['step_s']:.1f} s (render {row['render_s']:.2f}, semantic "
+              f"{row['semantic_s']:.1f}, points {row['consistency_s']:.2f}, backward "
+              f"{row['backward_s']:.1f}), peak RSS {row['peak_mb']:.0f} MB", flush=True)  # fmt: skip
+    base, chunked = out[0], out[1]
+    chunks = math.ceil(chunked["frames"] / chunked["chunk"])
+    per_chunk = base["step_s"] - base["consistency_s"] - base["optimizer_s"]
+    expected = chunks * per_chunk + base["consistency_s"] + base["optimizer_s"]
+    ratio = chunked["step_s"] / expected
+    print(f"chunked step / sum of its {chunks} chunks unchunked = {ratio:.3f} "
+          f"({'MET' if ratio <= 1.1 else 'MISS'} <= 1.10); peak {chunked['peak_mb']:.0f} MB "
+          f"({'MET' if chunked['peak_mb'] <= 4096 else 'MISS'} <= 4096 MB)")  # fmt: skip
+    out.append(dict(chunks=chunks, expected_step_s=expected, ratio=ratio))
     return out
 
 
@@ -172,36 +247,37 @@ def _clean(obj):
         return None
     if isinstance(obj, dict):
         return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list):
+    if isinstance(obj, list | tuple):
         return [_clean(v) for v in obj]
     return obj
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("--clips", nargs="*", default=["synthetic", "blackswan"])
-    ap.add_argument("--quick", action="store_true", help="small clips and budgets (minutes)")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clips", nargs="*", default=list(CLIPS))
+    ap.add_argument("--quick", action="store_true", help="short clips and budgets (minutes)")
     ap.add_argument("--steps", type=int, help="override the optimisation steps")
-    ap.add_argument("--atlas-seconds", type=float, help="override the atlas budget")
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--chunk", type=int, default=2, help="frames per chunk in the step-cost run")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper-as-published row")
     ap.add_argument("--step-cost-only", action="store_true")
     ap.add_argument("--no-step-cost", action="store_true")
+    ap.add_argument("--sheets", help="folder for the contact sheets (input | ours | frame-wise)")
     ap.add_argument("--save", help="folder to save the sketch videos in")
     ap.add_argument("--json", help="write the results as JSON")
-    ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", message="no CLIP weights")
-    results: dict = dict(
-        threads=args.threads, time=time.strftime("%Y-%m-%d %H:%M:%S"), load=os.getloadavg()
-    )
+    results: dict = dict(threads=args.threads, time=time.strftime("%Y-%m-%d %H:%M:%S"),
+                         load=os.getloadavg(), torch=torch.__version__)  # fmt: skip
     if not args.step_cost_only:
         results["clips"] = [run_clip(name, args) for name in args.clips]
+        print("\n== summary")
+        for r in results["clips"]:
+            missed = [k for k, v in r["targets"].items() if not v["met"]]
+            print(f"  {r['clip']:<15} {'all targets met' if not missed else 'missed: ' + '; '.join(missed)}")
     if not args.no_step_cost:
-        print("\n== step cost, 49 frames x 64 strokes at 224x224", flush=True)
+        print("\n== step cost, 49 frames x 64 strokes at 224x224, RN101, 5 views per frame", flush=True)
         results["step_cost"] = step_cost(args)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

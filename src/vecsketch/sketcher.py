@@ -52,7 +52,9 @@ class SketchConfig:
         num_strokes: N strokes per frame (the same index is the same stroke in every frame).
         steps: Adam steps of the main phase (reference code: 1201).
         refine_steps: steps of point-only refinement afterwards (reference code: 500).
-        warmup_steps: warm-up steps of the propagated strokes through the atlas (paper: 300).
+        warmup_steps: warm-up steps of the propagated strokes through the atlas (paper: 300;
+            default 0: the strokes tracked along the flow already correspond, and on hard
+            motion the atlas-only warm-up pulled a tenth of them off the object).
         width: base stroke width in pixels (w); per-frame widths follow the width rule.
         width_rule: apply sc_t = (sum D^t / max_i sum D^i)^(1/gamma) (False: constant width).
         gamma, width_method: the width rule's exponent and "paper" | "reference" variant.
@@ -92,7 +94,8 @@ class SketchConfig:
     Loss weights (0 switches a term off; it then costs nothing):
         w_semantic: the semantic term; None: the loss's own tuned weight (200 for CLIP, the
             paper's; :attr:`EdgeStructureLoss.default_weight` for the weights-free fallback).
-        w_consistency: atlas consistency (paper: 3).
+        w_consistency: atlas consistency (paper: 3; default 1: beside the flow-chain term the
+            atlas term's smooth correspondence costs fidelity on articulated motion).
         w_motion: flow-chain consistency between neighbouring frames
             (:class:`~vecsketch.losses.MotionConsistencyLoss`), per pixel of disagreement.
         w_region: ink off the object (:class:`~vecsketch.losses.ObjectRegionLoss`), per pixel
@@ -120,21 +123,21 @@ class SketchConfig:
     """
 
     num_strokes: int = 64
-    steps: int = 300
+    steps: int = 500
     refine_steps: int = 0
-    warmup_steps: int = 300
+    warmup_steps: int = 0
     width: float = 1.5
     width_rule: bool = True
     gamma: float = 3.0
     width_method: str = "paper"
     w_semantic: float | None = None
-    w_consistency: float = 3.0
+    w_consistency: float = 1.0
     w_motion: float = 0.05
     w_region: float = 0.05
     region_margin: float = 2.0
     w_shape: float = 0.05
     max_length_factor: float = 2.5
-    lr: float = 1.0
+    lr: float = 0.5
     lr_final: float = 0.1
     frames_per_step: int | None = 4
     frames_per_chunk: int | None = None
@@ -223,6 +226,30 @@ class SketchConfig:
         if unknown:
             raise ValueError(f"unknown SketchConfig fields {unknown}")
         return cls(**dict(d))
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> SketchConfig:
+        """The paper's method as published: copies of the sampled strokes warmed up 300 steps
+        through the atlas, 200 L_semantic + 3 L_consistency (L1, atlas only), Adam at a constant
+        1 px, CLIPasso's initialisation, no flow, region, prior, re-anchoring or visibility.
+        (The defaults differ where the benchmark on hard motion measured better: docs/method.md.)
+        """
+        base = dict(
+            warmup_steps=300,
+            track_init=False,
+            w_semantic=200.0,
+            w_consistency=3.0,
+            w_motion=0.0,
+            w_region=0.0,
+            w_shape=0.0,
+            lr=1.0,
+            lr_final=1.0,
+            init="paper",
+            reanchor_every=0,
+            visibility=False,
+        )
+        base.update(overrides)
+        return cls(**base)
 
     @classmethod
     def defaults(cls) -> dict[str, Any]:
