@@ -500,14 +500,21 @@ def cmd_sketch(args) -> int:
 
 
 def _run(sketcher, clip, out: Path, args, t0: float, atlas=None) -> int:
-    """Fit and export into ``out``; every input has been checked."""
+    """Fit and export into ``out``; every input has been checked. Under ``torchrun`` every
+    process fits (data-parallel over frames); rank 0 alone removes, writes and prints."""
+    from vecsketch.distributed import is_main_process
+
+    lead = is_main_process("auto")
     inputs = [getattr(args, name, None) for name in ("input", "masks", "atlas", "background")]
-    if args.force:
+    if args.force and lead:
         _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
+    _barrier()
     try:
         video = sketcher.fit(
             clip, atlas=atlas, checkpoint_dir=out / _CHECKPOINTS, resume=args.resume
         )
+        if not lead:
+            return 0
         # A resumed run's earlier exports go: the folder then holds exactly this run's files.
         _remove_run_outputs(out, keep_checkpoints=True, inputs=inputs)
         video.save(out / "sketch.npz")  # the result is safe before any export runs
@@ -641,6 +648,37 @@ def _is_user_error(exc: BaseException) -> bool:
     return isinstance(exc, torch.cuda.OutOfMemoryError)
 
 
+def _barrier() -> None:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def _start_distributed(args) -> bool:
+    """Join the process group ``torchrun`` (or Slurm with the same variables) describes:
+    ``WORLD_SIZE`` > 1 in the environment. Backend gloo for the CPU, NCCL for CUDA (one GPU per
+    process: ``LOCAL_RANK`` picks it). Returns True when this process started the group."""
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    if world <= 1 or args.command != "sketch":
+        return False
+    import torch
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        return False
+    cuda = str(getattr(args, "device", "cpu")).startswith("cuda")
+    if cuda:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        args.device = f"cuda:{local}"
+        torch.cuda.set_device(local)
+    dist.init_process_group("nccl" if cuda else "gloo", init_method="env://")
+    if dist.get_rank() != 0:  # one process speaks: the others' progress bars and lines go
+        args.quiet = True
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - for the process's lifetime
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     _one_line_warnings()
     parser = build_parser()
@@ -654,8 +692,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     commands = {"sketch": cmd_sketch, "demo": cmd_demo, "render": cmd_render, "apply": cmd_apply}
+    started = False
     try:
         with _sigterm_as_ctrl_c():
+            started = _start_distributed(args)
             return commands[args.command](args)
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
@@ -673,6 +713,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vecsketch {args.command}: internal error: {type(exc).__name__}: {msg}; "
               f"{BUG_REPORT}", file=sys.stderr)  # fmt: skip
         return 1
+    finally:
+        if started:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
 
 
 if __name__ == "__main__":  # pragma: no cover

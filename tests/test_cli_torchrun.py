@@ -1,0 +1,58 @@
+"""``torchrun --nproc_per_node=2 -m vecsketch sketch ...``: two CPU processes (gloo) sketch the
+clip data-parallel over frames, rank 0 alone writes, and the result equals one process's."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from vecsketch import SketchVideo, export
+from vecsketch.data import synthetic_clip
+
+pytestmark = pytest.mark.slow
+
+ARGS = ["--strokes", "5", "--steps", "6", "--atlas-steps", "40", "--frames-per-step", "4",
+        "--threads", "1", "--quiet"]  # fmt: skip
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(tmp: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("VECSKETCH_CLIP_WEIGHTS", "WORLD_SIZE", "RANK")}
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env.update(HOME=str(tmp / "home"), VECSKETCH_CACHE=str(tmp / "cache"), OMP_WAIT_POLICY="PASSIVE",
+               PYTHONPATH=os.pathsep.join([src, env.get("PYTHONPATH", "")]),
+               VECSKETCH_RASTER_BACKEND="torch")  # fmt: skip
+    return env
+
+
+def test_torchrun_two_processes_equal_one(tmp_path):
+    frames = tmp_path / "frames"
+    export.write_png_frames(synthetic_clip(frames=6, size=32).frames, frames)
+    one = subprocess.run([sys.executable, "-m", "vecsketch", "sketch", str(frames), "--out",
+                          str(tmp_path / "one"), *ARGS], env=_env(tmp_path),
+                         capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+                          "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
+                          "-m", "vecsketch", "sketch", str(frames), "--out", str(tmp_path / "two"),
+                          *ARGS], env=_env(tmp_path), capture_output=True, text=True,
+                         timeout=600)  # fmt: skip
+    assert two.returncode == 0, two.stderr[-3000:]
+    a = SketchVideo.load(tmp_path / "one" / "sketch.npz")
+    b = SketchVideo.load(tmp_path / "two" / "sketch.npz")
+    # float32: the 2-process sums round differently (atlas and sketch), a few 1e-4 px per step
+    diff = (a.points - b.points).abs()
+    assert float(diff.max()) < 0.05 and float(diff.mean()) < 1e-3, float(diff.max())
+    assert two.stdout.count("done in") == 1  # rank 0 alone speaks (and writes)
+    assert (tmp_path / "two" / "sketch.svg").is_file()
