@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from vecsketch import SketchVideo, export
 from vecsketch.data import synthetic_clip

@@ -114,7 +114,15 @@ def test_missing_and_unknown_fields_raise():
     with pytest.raises(TypeError, match="rendred"):
         _Count(1.0)(points=torch.ones(1, 1, 4, 2), rendred=1)
     with pytest.raises(TypeError, match="LossContext"):
-        _Count(1.0)(torch.ones(1))
+        _Count(1.0)({"points": torch.ones(1)})
+    # issue 4's call form: a point loss takes the points as its one positional argument ...
+    p = torch.ones(2, 1, 4, 2)
+    assert float(_Count(2.0)(p)) == float(_Count(2.0)(points=p))
+    with pytest.raises(TypeError, match="twice"):
+        _Count(2.0)(p, points=p)
+    # ... a loss of rendered images does not (what would the tensor be?)
+    with pytest.raises(TypeError, match="LossContext"):
+        EdgeStructureLoss()(torch.ones(1, 3, 8, 8))
 
 
 def test_combined_loss_weights_breakdown_and_skips_zero_weights():
@@ -474,7 +482,7 @@ def test_edge_structure_is_zero_when_ink_equals_the_edge_map():
     t = _frames(2, size=40, dtype=torch.float64)
     e = edge_map(t)
     sketch = (1.0 - e).expand(2, 3, 40, 40)
-    loss = EdgeStructureLoss()
+    loss = EdgeStructureLoss(target="gradient")
     assert float(loss(rendered=sketch, targets=t)) < 1e-12
     assert float(loss(rendered=torch.ones_like(t), targets=t)) > 0.1
 

@@ -415,7 +415,8 @@ def test_evaluate_and_table(clip, perfect):
     ours = evaluate(video, clip)
     canny = evaluate(canny_sketch(clip), clip)
     assert set(ours) == {"flicker", "flicker_rel", "jitter", "jitter_median", "chamfer",
-                         "chamfer_s2e", "chamfer_e2s"}  # fmt: skip
+                         "chamfer_s2e", "chamfer_e2s", "edge_recall", "on_object",
+                         "on_object_worst"}  # fmt: skip
     assert "jitter" not in canny and canny["chamfer"] == 0.0
     assert all(isinstance(v, float) for v in ours.values())
     # float32 control points of ~50 px round to ~4e-6 px
@@ -426,7 +427,7 @@ def test_evaluate_and_table(clip, perfect):
     assert lines[0].split()[0] == "method" and METRICS["chamfer"][0] in lines[0]
     assert lines[2].startswith("ours") and lines[3].startswith("Canny")
     assert " - " in lines[3] + " "  # no jitter for the baseline
-    assert "lower is better" in lines[-1]
+    assert "lower for the other metrics" in lines[-1] and "edge recall" in lines[-1]
     rows = [{"name": "a", "clip": 0.5, "extra": 3}, {"name": "b", "flicker": math.nan}]
     table = format_table(rows, legend=True)
     assert table.splitlines()[0].split()[:2] == ["method", "flicker"]  # known metrics first

@@ -40,7 +40,7 @@ def test_motion_loss_is_zero_on_the_true_motion_and_counts_the_motion_otherwise(
     motion = motion_from_affine(clip)
     src = torch.tensor([[[14.0, 15.0], [17.0, 13.0], [20.0, 18.0], [22.0, 21.0]]], dtype=torch.float64)
     follow = _moved_by(clip, src, 2)  # (T, 1, 4, 2)
-    loss = MotionConsistencyLoss(motion)
+    loss = MotionConsistencyLoss(motion, epsilon=0.0)  # L1: values by hand
     # An affine displacement field is linear, so its bilinear reading is exact.
     assert float(loss(points=follow)) == pytest.approx(0.0, abs=1e-9)
     # Static strokes: each pair costs |A_{t+1} A_t^-1 p - p|_1 forwards and the same backwards.
@@ -51,10 +51,10 @@ def test_motion_loss_is_zero_on_the_true_motion_and_counts_the_motion_otherwise(
         for t in range(len(clip) - 1)
     )
     assert float(loss(still)) == pytest.approx(want, rel=1e-9)  # positional points, as named
-    one_way = MotionConsistencyLoss(motion, both_directions=False)
+    one_way = MotionConsistencyLoss(motion, both_directions=False, epsilon=0.0)
     fwd = sum(float((fn(t, t + 1, src[0]) - src[0]).abs().sum()) for t in range(len(clip) - 1))
     assert float(one_way(points=still)) == pytest.approx(fwd, rel=1e-9)
-    mean = MotionConsistencyLoss(motion, reduction="mean")
+    mean = MotionConsistencyLoss(motion, reduction="mean", epsilon=0.0)
     assert float(mean(points=still)) == pytest.approx(want / (2 * 4 * (len(clip) - 1)), rel=1e-9)
 
 
@@ -67,11 +67,11 @@ def test_motion_loss_ignores_points_where_the_motion_is_unknown():
     pts = torch.zeros(t, 2, 4, 2, dtype=torch.float64)
     pts[:, 0] = torch.tensor([3.0, 8.0], dtype=torch.float64)  # in the unknown half: ignored
     pts[:, 1] = torch.tensor([12.0, 8.0], dtype=torch.float64)  # known: 1 px off per pair
-    value = MotionConsistencyLoss(m)(points=pts)
+    value = MotionConsistencyLoss(m, epsilon=0.0)(points=pts)
     assert float(value) == pytest.approx(1.0 * 4 * (t - 1))
     # the gradient of an unknown point is zero, a known one is pulled along the motion
     p = pts.clone().requires_grad_(True)
-    MotionConsistencyLoss(m)(points=p).backward()
+    MotionConsistencyLoss(m, epsilon=0.0)(points=p).backward()
     assert torch.all(p.grad[:, 0] == 0)
     assert float(p.grad[1:, 1, :, 0].sum()) < 0  # frame t+1 is pulled to +x
 
@@ -80,7 +80,7 @@ def test_motion_loss_matches_a_naive_loop_and_gradcheck(clip):
     motion = motion_from_affine(clip)
     g = torch.Generator().manual_seed(0)
     pts = 8 + 24 * torch.rand(len(clip), 3, 4, 2, generator=g, dtype=torch.float64)
-    loss = MotionConsistencyLoss(motion)
+    loss = MotionConsistencyLoss(motion, epsilon=0.0)
     fn = affine_point_map(clip.foreground_affine)
     naive = 0.0
     for t in range(len(clip) - 1):
@@ -103,6 +103,25 @@ def test_motion_loss_matches_a_naive_loop_and_gradcheck(clip):
         ref = ref + (y[t].reshape(-1, 2) - bwd_target).abs().sum()
     ref.backward()
     assert torch.allclose(x.grad, y.grad, atol=1e-12)
+
+
+def test_motion_loss_charbonnier_is_quadratic_near_consistency_and_l1_far(clip):
+    motion = motion_from_affine(clip)
+    src = torch.tensor([[[14.0, 15.0], [17.0, 13.0], [20.0, 18.0], [22.0, 21.0]]], dtype=torch.float64)
+    follow = _moved_by(clip, src, 0)
+    eps = 0.5
+    loss = MotionConsistencyLoss(motion, both_directions=False, epsilon=eps)
+    for shift in (0.01, 0.1, 3.0, 30.0):
+        p = follow.clone()
+        p[-1, :, :, 0] += shift  # the last frame moved right: its 4 points off by (shift, 0)
+        want = 4 * (((shift**2 + eps**2) ** 0.5) - eps)
+        assert float(loss(points=p)) == pytest.approx(want, rel=1e-7, abs=1e-12)
+        x = p.clone().requires_grad_(True)
+        loss(points=x).backward()
+        g = float(x.grad[-1, 0, 0, 0])
+        assert g == pytest.approx(shift / (shift**2 + eps**2) ** 0.5, rel=1e-7)
+    with pytest.raises(ValueError, match="epsilon"):
+        MotionConsistencyLoss(motion, epsilon=-1)
 
 
 def test_motion_loss_accepts_a_flow_field_and_checks_its_input(clip):

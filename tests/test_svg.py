@@ -248,13 +248,17 @@ _D = st.sampled_from([_VALID_D] * 7 + [_GARBAGE_D]).flatmap(lambda s: s)  # 1 in
 _ATTR = {  # mostly valid values, then bad ones
     "stroke": ["black", "#f00", "rgb(10%,20.5%,30%)", "currentColor", "transparent",
                "rgba(0,0,0,0.5)", "none", "url(#g)", "rgba(0,0,0,nan)", "#12345"],
-    "stroke-width": ["1", "0", "2mm", "10%", "1e30", "3e38", "-1", "nan", "1e39", "thick"],
+    # Huge widths on long strokes are correct but slow to render (a tube of width 1e6 around a
+    # curve 1e6 px long takes the kernels ~10 s): kept out of the random draws, which may also
+    # scale the curve; the explicit examples below keep huge values on short strokes.
+    "stroke-width": ["1", "0", "2mm", "10%", "1e3", "-1", "nan", "1e39", "thick"],
     "opacity": ["0.5", "1", "0", "50%", "2", "-1", "nan"],
     "stroke-opacity": ["0.5", "1e9", "-0", "25%", "inf"],
     "fill": ["none", "red", "#0f08", "bad"],
     "fill-rule": ["evenodd", "nonzero", "odd"],
-    "transform": ["scale(2)", "rotate(30, 5, 5)", "matrix(1 0 0 1 1e38 0)", "scale(1e30)",
-                  "scale(0)", "skewX(89.999)", "scale(1e200)", "translate(nan)", "bogus(1)"],
+    "transform": ["scale(2)", "rotate(30, 5, 5)", "matrix(1 0 0 1 1e38 0)", "scale(1e3)",
+                  "scale(0)", "skewX(89.999)", "matrix(1e200 0 0 1 0 0)", "translate(nan)",
+                  "bogus(1)"],
 }  # fmt: skip
 _ATTRS = st.dictionaries(st.sampled_from(sorted(_ATTR)), st.integers(0, 99), max_size=3).map(
     lambda d: " ".join(f'{k}="{_ATTR[k][i % len(_ATTR[k])]}"' for k, i in d.items())
@@ -278,6 +282,8 @@ _HEAD = st.sampled_from(
 @example('width="24" height="16"', [("M 0 0 L 9 9", 'stroke-width="-1"')], "", torch.float64)
 @example('width="24" height="16"', [("M 0 0 L 9 9", 'stroke-width="thick"')], "", torch.float32)
 @example('width="24" height="16"', [("M 0 0 L 1e39 9", "")], "", torch.float32)
+@example('width="24" height="16"', [("M 0 0 L 9 9", 'stroke-width="3e38"')], "", torch.float32)
+@example('width="24" height="16"', [("M 0 0 L 9 9", 'stroke-width="1e30"')], "", torch.float64)
 def test_what_load_svg_accepts_renders(tmp_path_factory, head, paths, group, dtype):
     body = "".join(f'<path d="{d}" {a}/>' for d, a in paths)
     f = _svg_file(

@@ -416,7 +416,8 @@ class VideoSketcher:
         if c.w_semantic is not None:
             from vecsketch.losses import SemanticLoss
 
-            if c.w_semantic == SemanticLoss.default_weight and not isinstance(loss, SemanticLoss):
+            clip_tuned = c.w_semantic == SemanticLoss.default_weight
+            if clip_tuned and not isinstance(loss, SemanticLoss) and tuned != c.w_semantic:
                 warnings.warn(
                     f"w_semantic={c.w_semantic:g} is the weight tuned for the CLIP loss, but the "
                     f"semantic term is {type(loss).__name__}"
