@@ -10,10 +10,12 @@ With ``d_n^t`` the mean distance (pixels) of stroke n's samples to the nearest c
 t (contour maps from :func:`~vecsketch.losses.contour_map`)::
 
     a_n^t = clamp((threshold + softness - d_n^t) / (2 softness), 0, 1)    (1 on a contour, 0 far)
-    v_n^t = (G_sigma * a_n)(t)                                             (smoothed along time)
+    v_n^t = min(a_n^t, (G_sigma * a_n)(t))                                 (smoothed along time)
 
 and the widths become ``w_n^t v_n^t``. Smoothing over ``sigma`` frames turns a stroke's
-disappearance into a fade over a few frames instead of a blink. Strokes keep their positions, so
+disappearance into a fade over a few frames instead of a blink; the minimum keeps it invisible in
+the frames where it draws nothing (a stroke left behind for one frame by fast motion is not shown
+there at half strength). Strokes keep their positions, so
 their identity and their motion are untouched.
 """
 
@@ -85,7 +87,7 @@ def stroke_visibility(
         k = gaussian_kernel1d(sigma, dtype=a.dtype, device=a.device)
         r = (k.numel() - 1) // 2
         x = _pad_edge(a.t()[:, None], r)  # (N, 1, T + 2r): each stroke along time
-        a = torch.nn.functional.conv1d(x, k.view(1, 1, -1))[:, 0].t()
+        a = torch.minimum(a, torch.nn.functional.conv1d(x, k.view(1, 1, -1))[:, 0].t())
     return a.clamp(0.0, 1.0)
 
 
