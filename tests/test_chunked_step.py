@@ -135,3 +135,61 @@ def test_sketcher_chunked_equals_unchunked(clip):
     h0 = [r["total"] for r in runs[0].meta["history"]]
     h1 = [r["total"] for r in runs[1].meta["history"]]
     assert h0 == pytest.approx(h1, rel=1e-10)
+
+
+def test_resume_with_a_loss_that_draws_random_views_is_exact(clip, tmp_path):
+    """The sketcher owns the one generator every draw comes from and checkpoints it."""
+    cfg = SketchConfig(num_strokes=4, steps=6, warmup_steps=0, frames_per_step=3, progress=False,
+                       dtype="float64", track_init=False, w_motion=0.0, checkpoint_every=2,
+                       reanchor_every=0)  # fmt: skip
+    whole = VideoSketcher(cfg, semantic=_semantic()).fit(clip, atlas=AffineAtlas(clip))
+
+    def stop(info):
+        if info.step == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        VideoSketcher(cfg, semantic=_semantic()).fit(clip, atlas=AffineAtlas(clip),
+                                                     checkpoint_dir=tmp_path, callback=stop)  # fmt: skip
+    resumed = VideoSketcher(cfg, semantic=_semantic()).fit(
+        clip, atlas=AffineAtlas(clip), checkpoint_dir=tmp_path, resume=True
+    )
+    torch.testing.assert_close(resumed.points, whole.points, rtol=0, atol=0)
+    # the checkpoint records which terms ran, with their weights
+    assert set(resumed.meta["losses"]) >= {"semantic", "consistency", "region", "shape"}
+    assert resumed.meta["losses"]["semantic"]["loss"] == "SemanticLoss"
+
+
+def test_one_knob_for_frames_per_step_and_the_atlas_follows_the_dtype(clip):
+    import warnings
+
+    cfg = SketchConfig(num_strokes=3, steps=1, warmup_steps=0, frames_per_step=5, progress=False,
+                       dtype="float64", atlas_steps=3, reanchor_every=0)  # fmt: skip
+    sk = VideoSketcher(cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sk.fit(clip)
+    assert next(sk.atlas.parameters()).dtype == torch.float64  # trained in the config's dtype
+    with pytest.warns(UserWarning, match="clip_weights.*ignored"):
+        VideoSketcher(cfg.replace(clip_weights="RN101.pt"), semantic=_semantic())
+
+def test_the_sketcher_alone_picks_the_frames_of_a_step(clip, monkeypatch):
+    """A semantic loss the sketcher builds gets frames_per_step=None: it scores exactly the
+    frames the sketcher rendered (SketchConfig.frames_per_step is the one knob)."""
+    import vecsketch.losses as losses
+
+    seen = {}
+
+    def fake(weights, **kw):
+        seen.update(kw["semantic_options"])
+        return _semantic()
+
+    monkeypatch.setattr(losses, "semantic_loss", fake)
+    cfg = SketchConfig(num_strokes=3, steps=1, frames_per_step=5, progress=False,
+                       semantic_options={"num_augs": 2})  # fmt: skip
+    VideoSketcher(cfg).semantic_loss()
+    assert seen == {"num_augs": 2, "frames_per_step": None}
+    # the user's own choice is kept
+    seen.clear()
+    VideoSketcher(cfg.replace(semantic_options={"frames_per_step": 2})).semantic_loss()
+    assert seen == {"frames_per_step": 2}

@@ -387,3 +387,21 @@ def test_stale_temporaries_are_cleaned_by_apply(saved_sketch, tmp_path):
     assert main(["apply", str(saved_sketch), "--out", str(out)]) == 0
     assert not left.exists()
     assert np.isfinite(SketchVideo.load(out / "sketch.npz").points.numpy()).all()
+
+
+def test_a_decompression_bomb_background_is_one_line(tmp_path, capsys):
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    bomb = tmp_path / "bomb.png"  # a header claiming 100000 x 100000 pixels, almost no data
+    bomb.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 100_000, 100_000, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))  # fmt: skip
+    src = tmp_path / "src"
+    demo_sketch(synthetic_clip(frames=2, size=32)).save(src / "sketch.npz")
+    assert main(["apply", str(src / "sketch.npz"), "--out", str(tmp_path / "o"),
+                 "--background", str(bomb)]) == 2  # fmt: skip
+    line = _one_error_line(capsys, "apply")
+    assert "10,000,000,000 pixels" in line and "bomb.png" in line

@@ -418,15 +418,18 @@ def _load_background(path: str, video):
             raise CliError(f"background {p} has {bg.num_frames} frames, the sketch has "
                            f"{video.num_frames}: give a still image or a long enough video")  # fmt: skip
         return bg.frames[: video.num_frames]
-    import numpy as np
-    import torch
-    from PIL import Image
+    import torch.nn.functional as F
 
-    try:
-        img = Image.open(p).convert("RGB").resize((video.width, video.height), Image.LANCZOS)
+    from vecsketch.video import read_image
+
+    try:  # refuses decompression bombs before decoding them
+        img = read_image(p)
     except OSError as exc:
         raise CliError(f"cannot read background image {p}: {exc}") from None
-    return torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1).contiguous()
+    if tuple(img.shape[-2:]) != (video.height, video.width):
+        img = F.interpolate(img[None], size=(video.height, video.width), mode="bicubic",
+                            align_corners=False, antialias=True)[0].clamp(0, 1)  # fmt: skip
+    return img.contiguous()
 
 
 def _export(video, out: Path, clip, background, quiet: bool) -> dict:
