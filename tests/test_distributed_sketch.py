@@ -89,6 +89,7 @@ def test_two_processes_equal_one(tmp_path):
     assert two[0]["history"] == pytest.approx(totals, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_two_processes_resume_with_rank_0_checkpoints(tmp_path):
     ck = tmp_path / "ck"
     _spawn(tmp_path, "first", stop_at=2, ckdir=ck)  # both ranks stop after step 2 (of 5)
