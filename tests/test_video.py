@@ -11,7 +11,15 @@ import torch
 from PIL import Image
 
 from vecsketch import video as video_mod
-from vecsketch.video import Clip, load_clip, mask_square, read_image, write_image, write_video
+from vecsketch.video import (
+    Clip,
+    ClipReader,
+    load_clip,
+    mask_square,
+    read_image,
+    write_image,
+    write_video,
+)
 
 
 def _frames(n: int, h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -321,3 +329,111 @@ def test_blackswan_paper_preprocessing():
     # background is white away from the mask edges
     far = torch.nn.functional.max_pool2d(clip.masks[:, 0].float(), 5, 1, 2) == 0
     assert torch.all(clip.frames.permute(0, 2, 3, 1)[far] > 0.99)
+
+
+# -- ClipReader: a chunk of frames at a time, the same frames as load_clip ------------------------
+
+
+def _moving_masks(n: int, h: int, w: int) -> np.ndarray:
+    """A blob that travels across the frame: each chunk's own union differs from the clip's."""
+    masks = np.zeros((n, h, w), bool)
+    for i in range(n):
+        x = 4 + (w - 16) * i // max(n - 1, 1)
+        masks[i, 8 + i % 3 : 16 + i % 3, x : x + 8] = True
+    return masks
+
+
+def test_clip_reader_folder_reads_what_load_clip_reads(tmp_path, monkeypatch):
+    n, h, w = 12, 30, 44
+    _write_folder(tmp_path / "frames", _frames(n, h, w, seed=3))
+    _write_masks(tmp_path / "masks", _moving_masks(n, h, w))
+    kw = dict(crop="mask", size=20)
+    whole = load_clip(tmp_path / "frames", tmp_path / "masks", **kw)
+    decoded = []
+    real = video_mod._read_rgb
+    monkeypatch.setattr(video_mod, "_read_rgb", lambda p: decoded.append(p) or real(p))
+    reader = ClipReader(tmp_path / "frames", tmp_path / "masks", **kw)
+    assert decoded == []  # opening reads headers and masks, never a frame
+    assert (reader.num_frames, reader.height, reader.width, reader.fps) == (12, 20, 20, 24.0)
+    for a, b in [(0, 5), (3, 9), (9, 12), (0, 12), (7, 8)]:
+        decoded.clear()
+        part = reader.read(a, b)
+        assert len(decoded) == b - a  # only the frames asked for are decoded
+        assert torch.equal(part.frames, whole.frames[a:b]) and torch.equal(part.masks, whole.masks[a:b])
+    # The crop is the union of every mask, not of the chunk's: a chunk loaded on its own would
+    # be cropped elsewhere.
+    alone = load_clip(tmp_path / "frames", tmp_path / "masks", max_frames=4, **kw)
+    assert not torch.equal(alone.frames, whole.frames[:4])
+    capped = ClipReader(tmp_path / "frames", tmp_path / "masks", max_frames=4, **kw)
+    assert len(capped) == 4 and torch.equal(capped.read().frames, alone.frames)
+
+
+class _CountingCapture:
+    """A cv2.VideoCapture that counts the frames it hands out (decoded and kept)."""
+
+    def __init__(self, cap, counts):
+        self.cap, self.counts = cap, counts
+
+    def read(self):
+        self.counts["read"] += 1
+        return self.cap.read()
+
+    def grab(self):
+        self.counts["grab"] += 1
+        return self.cap.grab()
+
+    def __getattr__(self, name):
+        return getattr(self.cap, name)
+
+
+def test_clip_reader_video_reads_what_load_clip_reads(tmp_path, monkeypatch):
+    import cv2
+
+    path = tmp_path / "clip.mp4"  # written with OpenCV directly, as a user's file would be
+    frames = _frames(20, 32, 48, seed=5)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 15.0, (48, 32))
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+    whole = load_clip(path, size=(16, 24))
+    counts = {"read": 0, "grab": 0}
+    real_open = video_mod._open_video
+
+    def counting_open(p):
+        cap, fps = real_open(p)
+        return _CountingCapture(cap, counts), fps
+
+    monkeypatch.setattr(video_mod, "_open_video", counting_open)
+    with ClipReader(path, size=(16, 24)) as reader:
+        assert (reader.num_frames, reader.height, reader.width, reader.fps) == (20, 16, 24, 15.0)
+        counts.update(read=0, grab=0)
+        for a, b in [(0, 6), (6, 13), (13, 20)]:  # sequential chunks: nothing decoded twice
+            part = reader.read(a, b)
+            assert torch.equal(part.frames, whole.frames[a:b])
+        assert counts == {"read": 20, "grab": 0}
+        counts.update(read=0, grab=0)
+        part = reader.read(4, 9)  # backwards: reopened, frames 0-3 skipped, not kept
+        assert torch.equal(part.frames, whole.frames[4:9])
+        assert counts == {"read": 5, "grab": 4}
+        assert torch.equal(reader.read(15, 17).frames, whole.frames[15:17])  # forwards again
+
+
+def test_clip_reader_checks_inputs_and_ranges(tmp_path):
+    _write_folder(tmp_path / "frames", _frames(4, 8, 8))
+    _write_masks(tmp_path / "masks", np.ones((3, 8, 8), bool))
+    with pytest.raises(ValueError, match="3 masks in .* but 4 frames"):
+        ClipReader(tmp_path / "frames", tmp_path / "masks")
+    with pytest.raises(ValueError, match="crop='mask' needs masks"):
+        ClipReader(tmp_path / "frames", crop="mask")
+    with pytest.raises(FileNotFoundError, match="nope"):
+        ClipReader(tmp_path / "nope")
+    reader = ClipReader(tmp_path / "frames")
+    for a, b in [(2, 2), (-1, 2), (0, 5), (3, 1)]:
+        with pytest.raises(ValueError, match=r"0 <= start < stop <= 4"):
+            reader.read(a, b)
+    with pytest.raises(TypeError, match="start must be a frame index"):
+        reader.read(1.0, 2)
+    Image.fromarray(_frames(1, 9, 8)[0]).save(tmp_path / "frames" / "00002.png")  # a new size
+    with pytest.raises(ValueError, match="00002.png is 8x9"):
+        ClipReader(tmp_path / "frames")

@@ -11,6 +11,11 @@ training starts. An ``--out`` folder that holds an earlier run is refused unless
 continues it or ``--force`` replaces it (``--force`` removes only the files vecsketch writes), so
 after a run the folder holds exactly what that run wrote (beside any files of the user's).
 
+A clip longer than ``--chunk-frames`` is sketched in overlapping chunks
+(:func:`vecsketch.long_clip.sketch_long_clip`): a line per chunk, checkpoints per chunk in
+``--out/checkpoints/chunk_003/``, ``--resume`` from the first unfinished chunk; its frames are
+read, and its previews written, a chunk at a time (no GIFs, no atlas outputs: docs/long-clips).
+
 User errors are one line on stderr (exit status 2). Anything else is a bug in vecsketch: its
 traceback is kept, followed by a line asking to report it (exit status 1). ``VECSKETCH_DEBUG=1``
 re-raises every error. Ctrl-C and SIGTERM stop after the current step, keep the checkpoint and
@@ -116,6 +121,7 @@ def _add_out_options(p: argparse.ArgumentParser, *, resumable: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from vecsketch.clip.loading import MODEL_NAMES
+    from vecsketch.long_clip import DEFAULT_CHUNK_FRAMES, DEFAULT_OVERLAP
     from vecsketch.sketcher import SketchConfig
 
     d = SketchConfig.defaults()  # the one source of the defaults shown and used here
@@ -208,6 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="K", help="steps between checkpoints in --out/checkpoints (default "
                     f"{default('checkpoint_every')}); Ctrl-C and SIGTERM save too")  # fmt: skip
     sk.add_argument("--quiet", action="store_true", help="no progress bars")
+    lg = sk.add_argument_group("long clips (more frames than --chunk-frames)")
+    lg.add_argument("--chunk-frames", type=_positive_int, default=DEFAULT_CHUNK_FRAMES,
+                    metavar="K", help="a longer clip is sketched in overlapping chunks of at most "
+                    f"K frames, each with its own atlas (default {DEFAULT_CHUNK_FRAMES})")  # fmt: skip
+    lg.add_argument("--chunk-overlap", type=_positive_int, default=DEFAULT_OVERLAP, metavar="K",
+                    help="frames shared by neighbouring chunks, which carry the strokes from one "
+                    f"chunk to the next (default {DEFAULT_OVERLAP}; at most a third of "
+                    "--chunk-frames)")  # fmt: skip
     _add_application_options(sk)
 
     dm = sub.add_parser(
@@ -280,7 +294,8 @@ _OUTPUT_FOLDERS = {
     "on_background": (r"frame_\d+\.png",),
     "atlas": (r"(reconstruction|comparison|alpha)\.mp4", r"atlas_(foreground|background|foreground_used)\.png",
               r"frame_\d+_(reconstruction|alpha)\.png", r"psnr\.json"),
-    "checkpoints": (r"sketch\.pt", r"atlas\.pt", r"atlas_training/atlas_train\.pt"),
+    "checkpoints": (r"sketch\.pt", r"atlas\.pt", r"atlas_training/atlas_train\.pt", r"chunks\.json",
+                    r"chunk_\d+/(sketch|atlas|result)\.pt", r"chunk_\d+/atlas_training/atlas_train\.pt"),
 }  # fmt: skip
 _CHECKPOINTS = "checkpoints"
 _PROBE = ".vecsketch-write-probe"
@@ -363,15 +378,23 @@ def _check_device(name: str) -> None:
 
 
 def _load_input_clip(args):
-    from vecsketch.video import load_clip
+    """The ``--input`` clip: a :class:`~vecsketch.video.Clip`, or, when it has more frames than
+    ``args.chunk_frames`` (if set), an open :class:`~vecsketch.video.ClipReader` (a long clip
+    is read a chunk at a time). Every input file is checked here."""
+    from vecsketch.video import ClipReader
 
     crop = args.crop if getattr(args, "crop", None) else ("mask" if args.masks else None)
     if crop == "none":
         crop = None
     if crop == "mask" and not args.masks:
         raise CliError("--crop mask needs --masks")
-    return load_clip(args.input, masks=args.masks, max_frames=getattr(args, "max_frames", None),
-                     size=getattr(args, "size", None), crop=crop)  # fmt: skip
+    reader = ClipReader(args.input, masks=args.masks, max_frames=getattr(args, "max_frames", None),
+                        size=getattr(args, "size", None), crop=crop)  # fmt: skip
+    chunk = getattr(args, "chunk_frames", None)
+    if chunk is not None and reader.num_frames > chunk:
+        return reader
+    with reader:
+        return reader.read()
 
 
 def _load_atlas(path: str, clip, device: str):
@@ -386,8 +409,9 @@ def _load_atlas(path: str, clip, device: str):
     return atlas
 
 
-def _apply(video, args):
-    """The application options, in a fixed order; the background is loaded at the final size."""
+def _apply(video, args, stream: bool = False):
+    """The application options, in a fixed order; the background is loaded at the final size
+    (with ``stream``, a background video is read a chunk at a time)."""
     from vecsketch import export
 
     if args.recolor:
@@ -398,26 +422,31 @@ def _apply(video, args):
         video = export.fill_closed(video, args.fill)
     if args.scale:
         video = export.resize(video, scale=args.scale)
-    background = _load_background(args.background, video) if args.background else None
+    background = _load_background(args.background, video, stream) if args.background else None
     return video, background
 
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 
 
-def _load_background(path: str, video):
-    """A still (3, H, W) or frames (T, 3, H, W) at the sketch's canvas size."""
-    from vecsketch.video import load_clip
+def _load_background(path: str, video, stream: bool = False):
+    """A still (3, H, W) or frames (T, 3, H, W) at the sketch's canvas size; with ``stream``,
+    a video is an open :class:`~vecsketch.video.ClipReader` instead (read a chunk at a time)."""
+    from vecsketch.video import ClipReader
 
     p = Path(path)
     if not p.exists():
         raise CliError(f"background not found: {p}")
     if p.is_dir() or p.suffix.lower() not in _IMAGE_SUFFIXES:
-        bg = load_clip(p, size=(video.height, video.width))
+        bg = ClipReader(p, size=(video.height, video.width))
         if bg.num_frames < video.num_frames:
+            bg.close()
             raise CliError(f"background {p} has {bg.num_frames} frames, the sketch has "
                            f"{video.num_frames}: give a still image or a long enough video")  # fmt: skip
-        return bg.frames[: video.num_frames]
+        if stream:
+            return bg
+        with bg:
+            return bg.read(0, video.num_frames).frames
     import numpy as np
     import torch
     from PIL import Image
@@ -429,24 +458,58 @@ def _load_background(path: str, video):
     return torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1).contiguous()
 
 
+def _on_canvas(frames, video):
+    """Input frames at the sketch's canvas size (a resized sketch, --scale, is overlaid on the
+    clip resampled to its canvas)."""
+    if frames.shape[-2:] == (video.height, video.width):
+        return frames
+    import torch.nn.functional as F
+
+    return F.interpolate(frames, size=(video.height, video.width), mode="bilinear",
+                         align_corners=False, antialias=True).clamp(0, 1)  # fmt: skip
+
+
 def _export(video, out: Path, clip, background, quiet: bool) -> dict:
     from vecsketch import export
 
-    frames = None
-    if clip is not None:
-        frames = clip.frames
-        if frames.shape[-2:] != (video.height, video.width):
-            # A resized sketch (--scale) is overlaid on the clip resampled to its canvas.
-            import torch.nn.functional as F
-
-            frames = F.interpolate(frames, size=(video.height, video.width), mode="bilinear",
-                                   align_corners=False, antialias=True).clamp(0, 1)  # fmt: skip
+    frames = _on_canvas(clip.frames, video) if clip is not None else None
     paths = export.export_all(video, out, clip=frames, progress=not quiet)
     if background is not None:
         comp = export.on_background(video, background.to(video.points.dtype))
         paths["background_png"] = export.write_png_frames(comp, out / "on_background")
         paths["background_mp4"] = export.write_mp4(comp, out / "on_background.mp4", fps=video.fps)
         paths["background_gif"] = export.write_gif(comp, out / "on_background.gif", fps=video.fps)
+    return paths
+
+
+def _export_streamed(video, out: Path, reader, background, quiet: bool, chunk: int) -> dict:
+    """:func:`_export` for a long sketch: frames read, rendered and written ``chunk`` at a time;
+    no GIFs (a GIF is assembled in memory)."""
+    import dataclasses
+
+    from vecsketch import export
+
+    frames = None
+    if reader is not None:
+
+        def frames(a, b):
+            return _on_canvas(reader.read(a, b).frames, video)
+
+    paths = export.export_streamed(video, out, frames=frames, chunk=chunk, progress=not quiet)
+    if background is not None:
+        T = video.num_frames
+        with export.MovieWriter(out / "on_background.mp4", fps=video.fps) as movie:
+            for a in range(0, T, chunk):
+                b = min(a + chunk, T)
+                part = dataclasses.replace(
+                    video, points=video.points[a:b], widths=video.widths[a:b]
+                )
+                bg = background if hasattr(background, "dim") else background.read(a, b).frames
+                comp = export.on_background(part, bg.to(video.points.dtype))
+                export.write_png_frames(comp, out / "on_background", first=a, total=T)
+                movie.write(comp)
+        paths["background_png"] = out / "on_background"
+        paths["background_mp4"] = out / "on_background.mp4"
     return paths
 
 
@@ -475,6 +538,7 @@ def _sketcher(cfg):
 
 def cmd_sketch(args) -> int:
     from vecsketch import SketchConfig
+    from vecsketch.video import Clip
 
     _setup_threads(args.threads)
     t0 = time.perf_counter()
@@ -484,9 +548,10 @@ def cmd_sketch(args) -> int:
         raise CliError("--atlas is not used by --frame-wise (the baseline has no atlas)")
     if args.clip_weights and not Path(args.clip_weights).expanduser().exists():
         raise CliError(f"--clip-weights {args.clip_weights}: no such file")
+    plan = _check_chunks(args)
     clip = _load_input_clip(args)
     print(f"clip: {clip.num_frames} frames of {clip.height}x{clip.width} from {args.input}"
-          + (" with masks" if clip.masks is not None else " (no masks)"))  # fmt: skip
+          + (" with masks" if clip.has_masks else " (no masks)"))  # fmt: skip
     cfg = SketchConfig(
         num_strokes=args.strokes, steps=args.steps, refine_steps=args.refine_steps,
         warmup_steps=args.warmup_steps, width=args.width, frames_per_step=args.frames_per_step,
@@ -495,37 +560,90 @@ def cmd_sketch(args) -> int:
         frame_wise=args.frame_wise, seed=args.seed, device=args.device,
         checkpoint_every=args.checkpoint_every, progress=not args.quiet,
     )  # fmt: skip
-    atlas = _load_atlas(args.atlas, clip, cfg.device) if args.atlas else None
-    return _run(_sketcher(cfg), clip, out, args, t0, atlas=atlas)
+    if isinstance(clip, Clip):
+        atlas = _load_atlas(args.atlas, clip, cfg.device) if args.atlas else None
+        return _run(_sketcher(cfg), clip, out, args, t0, atlas=atlas)
+    with clip:  # a long clip: a ClipReader, sketched in chunks
+        chunks = plan(clip.num_frames)
+        if args.atlas:
+            raise CliError(f"--atlas is one atlas of the whole clip, but this clip's "
+                           f"{clip.num_frames} frames are sketched in {len(chunks)} chunks, each "
+                           f"with its own atlas (--chunk-frames {args.chunk_frames}); leave "
+                           "--atlas out, or give --max-frames / a larger --chunk-frames")  # fmt: skip
+        if args.frame_wise:
+            raise CliError(f"--frame-wise is not sketched in chunks: this clip has "
+                           f"{clip.num_frames} frames, more than --chunk-frames "
+                           f"{args.chunk_frames} (raise it to sketch the clip in one piece)")  # fmt: skip
+        print(f"long clip: {len(chunks)} chunks of up to {max(b - a for a, b in chunks)} frames, "
+              f"{args.chunk_overlap} shared by neighbours (--chunk-frames {args.chunk_frames}, "
+              f"--chunk-overlap {args.chunk_overlap})")  # fmt: skip
+        return _run(_sketcher(cfg), None, out, args, t0, reader=clip)
 
 
-def _run(sketcher, clip, out: Path, args, t0: float, atlas=None) -> int:
-    """Fit and export into ``out``; every input has been checked."""
+def _check_chunks(args):
+    """The chunk settings, checked before anything is read: a plan for a clip's frame count."""
+    from vecsketch.long_clip import plan_chunks
+
+    try:
+        plan_chunks(args.chunk_frames + 1, args.chunk_frames, args.chunk_overlap)
+    except ValueError as exc:
+        msg = (
+            str(exc).replace("chunk_frames", "--chunk-frames").replace("overlap", "--chunk-overlap")
+        )
+        raise CliError(msg) from None
+    return lambda n: plan_chunks(n, args.chunk_frames, args.chunk_overlap)
+
+
+def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) -> int:
+    """Fit and export into ``out``; every input has been checked. With ``reader`` (a long
+    clip, ``clip`` None) the clip is sketched in chunks and exported a chunk at a time."""
     inputs = [getattr(args, name, None) for name in ("input", "masks", "atlas", "background")]
     if args.force:
         _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
     try:
-        video = sketcher.fit(
-            clip, atlas=atlas, checkpoint_dir=out / _CHECKPOINTS, resume=args.resume
-        )
+        if reader is None:
+            video = sketcher.fit(
+                clip, atlas=atlas, checkpoint_dir=out / _CHECKPOINTS, resume=args.resume
+            )
+        else:
+            from vecsketch.long_clip import sketch_long_clip
+
+            video = sketch_long_clip(reader, sketcher=sketcher, chunk_frames=args.chunk_frames,
+                                     overlap=args.chunk_overlap, checkpoint_dir=out / _CHECKPOINTS,
+                                     resume=args.resume, progress=not args.quiet)  # fmt: skip
         # A resumed run's earlier exports go: the folder then holds exactly this run's files.
         _remove_run_outputs(out, keep_checkpoints=True, inputs=inputs)
         video.save(out / "sketch.npz")  # the result is safe before any export runs
         paths = {}
-        if sketcher.atlas is not None:
+        if reader is None and sketcher.atlas is not None:
             paths["atlas"] = sketcher.atlas.save(out / "atlas.pt")
             sketcher.atlas.export(out / "atlas", clip)
             paths["atlas outputs"] = out / "atlas"
-        video, background = _apply(video, args)
-        paths.update(_export(video, out, clip, background, args.quiet))
+        video, background = _apply(video, args, stream=reader is not None)
+        if reader is None:
+            paths.update(_export(video, out, clip, background, args.quiet))
+        else:
+            with contextlib.ExitStack() as stack:
+                if hasattr(background, "close"):  # a background video, read a chunk at a time
+                    stack.enter_context(background)
+                paths.update(_export_streamed(video, out, reader, background, args.quiet,
+                                              args.chunk_frames))  # fmt: skip
     except KeyboardInterrupt:
         how = "--resume" + (" (instead of --force)" if args.force else "")
         print(f"\ninterrupted: progress is saved in {out / _CHECKPOINTS}; "
               f"run the same command with {how} to continue", file=sys.stderr)  # fmt: skip
         return 130
     _print_outputs(paths, out)
+    if reader is not None:
+        print(_LONG_NOTE.format(ck=out / _CHECKPOINTS))
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+_LONG_NOTE = (
+    "long clip: no GIFs (they are assembled in memory) and no atlas outputs (every "
+    "chunk has its own atlas: {ck}/chunk_*/atlas.pt)"
+)
 
 
 def cmd_demo(args) -> int:
@@ -580,6 +698,7 @@ def cmd_render(args) -> int:
 
 def cmd_apply(args) -> int:
     from vecsketch import SketchVideo
+    from vecsketch.long_clip import DEFAULT_CHUNK_FRAMES
 
     out = _prepare_out(args.out, force=args.force, resumable=False)
     sketch = Path(args.sketch)
@@ -587,18 +706,31 @@ def cmd_apply(args) -> int:
         raise CliError(f"{sketch} lies in --out {out}, where apply writes its own sketch.npz: "
                        "choose another --out")  # fmt: skip
     video = SketchVideo.load(sketch)
+    # A long sketch is exported a chunk of frames at a time, as 'sketch' exports it.
+    long = video.num_frames > DEFAULT_CHUNK_FRAMES
     clip = None
     if args.input:
         args.size = (video.height, video.width)
         args.crop = "mask" if args.masks else None
         args.max_frames = video.num_frames
+        args.chunk_frames = DEFAULT_CHUNK_FRAMES if long else None
         clip = _load_input_clip(args)
-    video, background = _apply(video, args)
-    if args.force:
-        inputs = [args.sketch, args.input, args.masks, args.background]
-        _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
-    paths = _export(video, out, clip, background, False)
+    with contextlib.ExitStack() as stack:
+        if long and clip is not None:
+            stack.enter_context(clip)
+        video, background = _apply(video, args, stream=long)
+        if hasattr(background, "close"):
+            stack.enter_context(background)
+        if args.force:
+            inputs = [args.sketch, args.input, args.masks, args.background]
+            _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
+        if long:
+            paths = _export_streamed(video, out, clip, background, False, DEFAULT_CHUNK_FRAMES)
+        else:
+            paths = _export(video, out, clip, background, False)
     _print_outputs(paths, out)
+    if long:
+        print(f"long sketch ({video.num_frames} frames): no GIFs (they are assembled in memory)")
     return 0
 
 

@@ -255,8 +255,10 @@ class StrokeAnchor:
     Attributes:
         frames: (K,) int64 indices into the clip of the anchored frames.
         points: (K, N, 4, 2) their control points, pixels (N = ``num_strokes``).
-        widths: (K, N) their widths, or None. With widths, the clip's widths follow the width
-            rule scaled so that the anchored frames keep theirs on average.
+        widths: (K, N) their widths before the visibility fade (``VideoSketcher.widths`` after
+            the fit that made them: the fade of this clip is applied on top), or None. With
+            widths, the clip's widths follow the width rule scaled so that the anchored frames
+            keep theirs on average.
         weight: weight of the :class:`~vecsketch.losses.AnchorLoss` that holds them (per pixel).
 
     The strokes of every other frame start from the last anchored frame's, carried along the
@@ -356,6 +358,9 @@ class VideoSketcher:
         self.rank, self.world_size = 0, 1
         self.atlas = None
         self.motion = None
+        # (T, N) widths of the last fit before the visibility fade (the result's widths carry
+        # the fade): what a StrokeAnchor of the next chunk of a long clip starts from.
+        self.widths: torch.Tensor | None = None
         self.timings: dict[str, float] = {}
         self.history: list[dict[str, float]] = []
 
@@ -711,6 +716,7 @@ class VideoSketcher:
         if ckpt_path is not None:
             save_checkpoint(ckpt_path, state)
         shown = widths
+        self.widths = widths.detach().cpu()
         if c.visibility:
             from vecsketch.visibility import stroke_visibility
 

@@ -4,6 +4,8 @@
 (anything OpenCV decodes: mp4, avi, mov, ...), optionally with a folder of masks, and applies the
 preprocessing of Sketch Video Synthesis: the first ``max_frames`` frames, a square crop around the
 union of the masks with a white background outside the mask (``crop="mask"``) and a resize.
+:class:`ClipReader` reads the same frames a chunk at a time (long clips: memory follows the
+chunk, not the clip).
 
 A :class:`Clip` is a plain dataclass of tensors; :func:`vecsketch.data.synthetic_clip` returns one
 too, with ground-truth motion attached. Conventions: frames ``(T, 3, H, W)`` float in [0, 1],
@@ -197,8 +199,9 @@ def _read_mask(path: Path) -> np.ndarray:
     return arr > 127
 
 
-def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
-    """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
+def _open_video(path: Path) -> tuple[Any, float]:
+    """An opened ``cv2.VideoCapture`` of ``path`` and its frame rate; pictures larger than
+    MAX_IMAGE_PIXELS and undecodable files are refused with one-line ``ValueError``s."""
     cv2 = _cv2()
     if path.suffix.lower() in IMAGE_EXTENSIONS:  # one picture: Pillow reads its size cheaply
         try:
@@ -211,13 +214,23 @@ def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], f
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ValueError(f"cannot open video {path} (OpenCV could not decode it)")
-    fps = float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS
-    frames: list[np.ndarray] = []
-    count = 0
     try:
         # Refused before decoding: FFmpeg would allocate whatever the header claims.
         size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         _check_pixels("video", path, *size)
+    except BaseException:
+        cap.release()
+        raise
+    return cap, float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS
+
+
+def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
+    """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
+    cv2 = _cv2()
+    cap, fps = _open_video(path)
+    frames: list[np.ndarray] = []
+    count = 0
+    try:
         while True:
             ok, bgr = cap.read()
             if not ok:
@@ -305,6 +318,66 @@ def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (hw[1], hw[0]), interpolation=interp)
 
 
+class _Preprocess:
+    """The crop, white-out and resize of :func:`load_clip`, fixed for a whole clip, applied one
+    frame at a time (so :class:`ClipReader` prepares a chunk exactly as ``load_clip`` the clip).
+
+    ``union``: (H, W) bool union of the kept masks (needed for ``crop="mask"``), or None.
+    """
+
+    def __init__(self, crop: Any, size: Any, h: int, w: int, union: np.ndarray | None,
+                 has_masks: bool) -> None:  # fmt: skip
+        self.white = False
+        self.box: tuple[int, int, int, int] | None = None
+        if crop is not None:
+            if isinstance(crop, str):
+                if crop != "mask":
+                    raise ValueError(
+                        f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
+                    )
+                if not has_masks:
+                    raise ValueError("crop='mask' needs masks (pass the masks folder)")
+                top, left, side = mask_square(union[None])
+                self.white, self.box = True, (top, left, side, side)
+            else:
+                if not (isinstance(crop, Sequence) and len(crop) == 4):
+                    raise ValueError(
+                        f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
+                    )
+                ch = require_positive_int("crop height", crop[2])
+                cw = require_positive_int("crop width", crop[3])
+                self.box = (int(crop[0]), int(crop[1]), ch, cw)
+        if self.box is not None:
+            h, w = self.box[2], self.box[3]
+        self.hw = _target_size(size, h, w)
+
+    def image(self, im: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+        """(H, W, 3) uint8 -> the cropped (white outside the mask with ``crop="mask"``) frame,
+        still uint8 and not yet resized."""
+        if self.box is None:
+            return im
+        if self.white:
+            white = np.uint8(255)
+            im = np.where(mask[..., None], im, white)  # background white outside the mask
+            return crop_pad(im, *self.box, white)
+        return crop_pad(im, *self.box, np.uint8(0))
+
+    def mask(self, m: np.ndarray) -> np.ndarray:
+        return m if self.box is None else crop_pad(m, *self.box, False)
+
+    def tensors(self, images: list[np.ndarray],
+                masks: list[np.ndarray] | None) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+        """Cropped frames and masks -> (T, 3, H', W') float32 in [0, 1], (T, 1, H', W') bool."""
+        hw = self.hw
+        frames = np.stack([_resize(im, hw) for im in images]).astype(np.float32) / 255.0
+        frames_t = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+        masks_t = None
+        if masks is not None:
+            ms = np.stack([_resize(m.astype(np.float32), hw) for m in masks]) >= 0.5
+            masks_t = torch.from_numpy(ms)[:, None].contiguous()
+        return frames_t, masks_t
+
+
 # ----------------------------------------------------------------------------- public API
 
 
@@ -385,48 +458,208 @@ def load_clip(
                 )
             mask_arrays.append(m)
 
-    if crop is not None:
-        if isinstance(crop, str):
-            if crop != "mask":
-                raise ValueError(
-                    f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
-                )
-            if mask_arrays is None:
-                raise ValueError("crop='mask' needs masks (pass the masks folder)")
-            top, left, side = mask_square(np.stack(mask_arrays))
-            white = np.uint8(255)
-            cropped = []
-            for im, m in zip(images, mask_arrays, strict=True):
-                im = np.where(m[..., None], im, white)  # background white outside the mask
-                cropped.append(crop_pad(im, top, left, side, side, white))
-            images = cropped
-            mask_arrays = [crop_pad(m, top, left, side, side, False) for m in mask_arrays]
-        else:
-            if not (isinstance(crop, Sequence) and len(crop) == 4):
-                raise ValueError(
-                    f"crop must be None, 'mask' or (top, left, height, width), got {crop!r}"
-                )
-            top, left = int(crop[0]), int(crop[1])
-            ch = require_positive_int("crop height", crop[2])
-            cw = require_positive_int("crop width", crop[3])
-            images = [crop_pad(im, top, left, ch, cw, np.uint8(0)) for im in images]
-            if mask_arrays is not None:
-                mask_arrays = [crop_pad(m, top, left, ch, cw, False) for m in mask_arrays]
-
-    h, w = images[0].shape[:2]
-    hw = _target_size(size, h, w)
-    frames = np.stack([_resize(im, hw) for im in images]).astype(np.float32) / 255.0
-    frames_t = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
-    masks_t = None
-    if mask_arrays is not None:
-        ms = np.stack([_resize(m.astype(np.float32), hw) for m in mask_arrays]) >= 0.5
-        masks_t = torch.from_numpy(ms)[:, None].contiguous()
+    union = None
+    if crop == "mask" and mask_arrays is not None:
+        union = np.stack(mask_arrays).any(axis=0)
+    prep = _Preprocess(crop, size, h, w, union, mask_arrays is not None)
+    if mask_arrays is None:
+        images = [prep.image(im, None) for im in images]
+    else:
+        images = [prep.image(im, m) for im, m in zip(images, mask_arrays, strict=True)]
+        mask_arrays = [prep.mask(m) for m in mask_arrays]
+    frames_t, masks_t = prep.tensors(images, mask_arrays)
     return Clip(
         frames=frames_t,
         masks=masks_t,
         fps=float(fps) if fps is not None else clip_fps,
         source=str(src),
     )
+
+
+class ClipReader:
+    """A clip on disk, decoded a chunk of frames at a time: memory follows the chunk, not the clip.
+
+    Same arguments and the same preprocessing as :func:`load_clip`: ``reader.read(start, stop)``
+    equals ``load_clip(...).subclip(start, stop)``, frame for frame, without the other frames
+    ever being decoded into memory. Opening the reader checks every input first (a pass over
+    the masks, which are small, and the frames' headers or the video's frames without keeping
+    them), so a bad file fails before any work starts; ``crop="mask"`` takes its square from
+    the union of every kept mask, so every chunk has the same crop.
+
+    A video file is decoded sequentially: reading on from where the last read stopped costs
+    nothing extra; reading an earlier frame reopens the file and skips to it (decoding without
+    keeping the frames in between). Use it as a context manager, or call :meth:`close`.
+
+    Attributes:
+        num_frames: T, the frames kept (``max_frames`` at most).
+        height, width: the size of the frames :meth:`read` returns.
+        fps: the video's frame rate (24 for folders), or the ``fps`` given.
+        source: ``str(source)``.
+        has_masks: whether masks were given.
+    """
+
+    def __init__(
+        self,
+        source: str | os.PathLike,
+        masks: str | os.PathLike | None = None,
+        *,
+        max_frames: int | None = None,
+        size: int | tuple[int, int] | None = None,
+        crop: str | tuple[int, int, int, int] | None = None,
+        fps: float | None = None,
+    ) -> None:
+        src = Path(source)
+        if max_frames is not None:
+            max_frames = require_positive_int("max_frames", max_frames)
+        if not src.exists():
+            raise FileNotFoundError(f"clip source not found: {src}")
+        self._path = src
+        self._cap: Any = None
+        self._pos = 0  # the next frame the open capture decodes
+        self._files: list[Path] | None = None
+        if src.is_dir():
+            files = _list_images(src, "frames")
+            total = len(files)
+            self._files = files[:max_frames] if max_frames else files
+            h, w = self._check_folder(self._files)
+            clip_fps = DEFAULT_FPS
+        else:
+            total, h, w, clip_fps = self._scan_video(src)
+        self.num_frames = total if max_frames is None else min(total, max_frames)
+        self._masks: list[Path] | None = None
+        union = None
+        if masks is not None:
+            mask_files = _list_images(Path(masks), "masks")
+            if len(mask_files) != total:
+                raise ValueError(
+                    f"mask count does not match frame count: {len(mask_files)} masks in {masks} "
+                    f"but {total} frames in {src}"
+                )
+            self._masks = mask_files[: self.num_frames]
+            union = np.zeros((h, w), dtype=bool)
+            for mp in self._masks:  # one mask at a time: checked, and the union for the crop
+                union |= self._mask(mp, h, w)
+        self._size = (h, w)
+        self._prep = _Preprocess(crop, size, h, w, union, masks is not None)
+        self.height, self.width = self._prep.hw
+        if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float))
+                                or not fps > 0):  # fmt: skip
+            raise ValueError(f"fps must be a positive number, got {fps!r}")
+        self.fps = float(fps) if fps is not None else clip_fps
+        self.source = str(src)
+        self.has_masks = masks is not None
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __enter__(self) -> ClipReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the video file (a later :meth:`read` opens it again)."""
+        if self._cap is not None:
+            self._cap.release()
+            self._cap, self._pos = None, 0
+
+    def read(self, start: int = 0, stop: int | None = None) -> Clip:
+        """Frames ``start:stop`` (0 <= start < stop <= T) as a :class:`Clip`: frames
+        (stop - start, 3, H, W) float32 in [0, 1], masks (stop - start, 1, H, W) bool or None.
+        Only these frames are decoded and held."""
+        stop = self.num_frames if stop is None else stop
+        for name, v in (("start", start), ("stop", stop)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise TypeError(f"{name} must be a frame index (int), got {describe(v)}")
+        if not 0 <= start < stop <= self.num_frames:
+            raise ValueError(
+                f"read(start, stop) needs 0 <= start < stop <= {self.num_frames} (the clip's "
+                f"frames), got start={start}, stop={stop}"
+            )
+        if self._files is not None:
+            images = [self._image(p) for p in self._files[start:stop]]
+        else:
+            images = self._decode(int(start), int(stop))
+        prep, masks = self._prep, None
+        if self._masks is None:
+            images = [prep.image(im, None) for im in images]
+        else:
+            raw = [self._mask(p, *self._size) for p in self._masks[start:stop]]
+            images = [prep.image(im, m) for im, m in zip(images, raw, strict=True)]
+            masks = [prep.mask(m) for m in raw]
+        frames_t, masks_t = self._prep.tensors(images, masks)
+        return Clip(frames=frames_t, masks=masks_t, fps=self.fps, source=self.source)
+
+    # ------------------------------------------------------------------ internals
+
+    def _check_folder(self, files: list[Path]) -> tuple[int, int]:
+        """Every kept frame's size from its header (nothing decoded): all must be equal."""
+        size = None
+        for p in files:
+            with _open_image(p, "image") as im:
+                wh = im.size
+            if size is None:
+                size, first = wh, p
+            elif wh != size:
+                raise ValueError(
+                    f"frames must all have the same size: {first} is {size[0]}x{size[1]} but "
+                    f"{p} is {wh[0]}x{wh[1]}"
+                )
+        return size[1], size[0]
+
+    def _scan_video(self, path: Path) -> tuple[int, int, int, float]:
+        """Count the video's frames (every one decoded, none kept) and read the first one's size."""
+        cap, fps = _open_video(path)
+        count, hw = 0, None
+        try:
+            ok, bgr = cap.read()
+            if ok:
+                count, hw = 1, bgr.shape[:2]
+                while cap.grab():
+                    count += 1
+        finally:
+            cap.release()
+        if not count:
+            raise ValueError(f"video {path} has no decodable frames")
+        return count, hw[0], hw[1], fps
+
+    def _image(self, path: Path) -> np.ndarray:
+        im = _read_rgb(path)
+        if im.shape[:2] != self._size:
+            h, w = self._size
+            raise ValueError(f"frame {path} is {im.shape[1]}x{im.shape[0]} but the clip's frames "
+                             f"are {w}x{h} (it changed since the reader opened it)")  # fmt: skip
+        return im
+
+    @staticmethod
+    def _mask(path: Path, h: int, w: int) -> np.ndarray:
+        m = _read_mask(path)
+        if m.shape != (h, w):
+            raise ValueError(f"mask {path} is {m.shape[1]}x{m.shape[0]} but the frames are {w}x{h}")
+        return m
+
+    def _ended(self) -> ValueError:
+        return ValueError(f"video {self._path} ended at frame {self._pos}, but it had "
+                          f"{self.num_frames} frames when the reader opened it")  # fmt: skip
+
+    def _decode(self, start: int, stop: int) -> list[np.ndarray]:
+        cv2 = _cv2()
+        if self._cap is None or start < self._pos:
+            self.close()
+            self._cap, _ = _open_video(self._path)
+        while self._pos < start:  # skip forward without keeping the frames
+            if not self._cap.grab():
+                raise self._ended()
+            self._pos += 1
+        out = []
+        while self._pos < stop:
+            ok, bgr = self._cap.read()
+            if not ok:
+                raise self._ended()
+            out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            self._pos += 1
+        return out
 
 
 def to_uint8(images: torch.Tensor) -> np.ndarray:

@@ -8,7 +8,8 @@ Outputs (docs/export.md):
 - :func:`write_png_frames`, :func:`write_mp4`, :func:`write_webm`, :func:`write_gif`: previews.
 - :func:`overlay_frames`: the sketch over the clip's frames; :func:`contact_sheet`: one picture.
 - :func:`html_page`: input | sketch | overlay side by side, relative links.
-- :func:`export_all`: all of the above into one folder.
+- :func:`export_all`: all of the above into one folder; :func:`export_streamed`: the same (but
+  the GIFs) for long videos, a chunk of frames at a time (:class:`MovieWriter`).
 
 Applications (docs/applications.md), each returning a new SketchVideo unless noted:
 :func:`recolor`, :func:`scale_widths`, :func:`resize`, :func:`fill_closed` (fills stored in
@@ -17,7 +18,13 @@ Applications (docs/applications.md), each returning a new SketchVideo unless not
 
 from vecsketch.export.animated_svg import animated_svg, animated_svg_string, key_times
 from vecsketch.export.applications import fill_closed, recolor, resize, scale_widths
-from vecsketch.export.bundle import DEFAULT_FORMATS, FORMATS, export_all
+from vecsketch.export.bundle import (
+    DEFAULT_FORMATS,
+    FORMATS,
+    STREAMED_FORMATS,
+    export_all,
+    export_streamed,
+)
 from vecsketch.export.color import NAMED_COLORS, parse_color
 from vecsketch.export.composite import contact_sheet, on_background, overlay_frames
 from vecsketch.export.fill_raster import fill_coverage, paint_fills, polygonize
@@ -32,6 +39,7 @@ from vecsketch.export.fills import (
 from vecsketch.export.frame_svg import frame_svg_string, frame_svgs
 from vecsketch.export.html import html_page
 from vecsketch.export.previews import (
+    MovieWriter,
     gif_durations,
     write_gif,
     write_mp4,
@@ -44,10 +52,10 @@ __all__ = [
     "animated_svg", "animated_svg_string", "key_times",
     "frame_svgs", "frame_svg_string",
     "render",
-    "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations",
+    "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "MovieWriter",
     "overlay_frames", "on_background", "contact_sheet",
     "html_page",
-    "export_all", "FORMATS", "DEFAULT_FORMATS",
+    "export_all", "export_streamed", "FORMATS", "DEFAULT_FORMATS", "STREAMED_FORMATS",
     "recolor", "scale_widths", "resize", "fill_closed",
     "Fills", "FILL_RULES", "get_fills", "with_fills", "closed_strokes", "self_intersecting",
     "fill_coverage", "paint_fills", "polygonize",

@@ -36,11 +36,12 @@ import tempfile
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from vecsketch._checks import describe, require_float
+from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
 from vecsketch.atomic import atomic_target
 from vecsketch.export.frame_svg import frame_names
 from vecsketch.export.render import render
@@ -49,7 +50,7 @@ from vecsketch.video import to_uint8
 
 __all__ = [
     "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "mp4_codec",
-    "MP4_CODECS",
+    "MP4_CODECS", "MovieWriter",
 ]  # fmt: skip
 
 Source = SketchVideo | torch.Tensor
@@ -101,6 +102,8 @@ def write_png_frames(
     scale: float = 1.0,
     background: float | torch.Tensor = 1.0,
     prefix: str = "frame_",
+    first: int = 0,
+    total: int | None = None,
 ) -> list[Path]:
     """Write one PNG per frame, ``folder/frame_00000.png`` ...
 
@@ -110,15 +113,24 @@ def write_png_frames(
         scale: render scale (SketchVideo only; vector).
         background: as in :func:`vecsketch.render_strokes` (SketchVideo only).
         prefix: file name prefix.
+        first, total: the frames are frames ``first .. first + T - 1`` of a video of ``total``
+            frames (default ``first + T``), named as that video's (a long video written a chunk
+            at a time).
     Returns:
         T paths; each PNG is H' x W' RGB, 8 bit.
     """
     from PIL import Image
 
     arr, _ = _frames(source, None, scale, background, need_fps=False)
+    first = require_positive_int("first", first, minimum=0)
+    total = first + len(arr) if total is None else require_positive_int("total", total)
+    if first + len(arr) > total:
+        raise ValueError(f"frames {first}..{first + len(arr) - 1} do not fit a video of total="
+                         f"{total} frames")  # fmt: skip
     folder = Path(folder)
     out = []
-    for im, name in zip(arr, frame_names(len(arr), prefix, ".png"), strict=True):
+    names = frame_names(total, prefix, ".png")[first : first + len(arr)]
+    for im, name in zip(arr, names, strict=True):
         with atomic_target(folder / name) as tmp:
             Image.fromarray(im).save(tmp, format="PNG")
         out.append(folder / name)
@@ -154,25 +166,190 @@ def _even(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-def _write_cv2(path: Path, arr: np.ndarray, fps: float, fourcc: str) -> Path:
-    import cv2
+class _CvSink:
+    """Frames into an OpenCV VideoWriter (``fourcc``: mp4v, VP80, ...)."""
 
-    arr = _even(arr)
-    h, w = arr.shape[1:3]
-    with atomic_target(path) as tmp:
+    def __init__(self, tmp: Path, path: Path, fps: float, size: tuple[int, int], fourcc: str):
+        import cv2
+
+        h, w = size
         with _quiet_native_stderr():
-            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h))
-        if not writer.isOpened():
+            self.writer = cv2.VideoWriter(
+                str(tmp), cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h)
+            )
+        if not self.writer.isOpened():
             raise ValueError(
                 f"OpenCV cannot write {fourcc!r} video to {path} (this OpenCV build lacks the "
                 "encoder; use write_gif or write_png_frames)"
             )
+
+    def write(self, im: np.ndarray) -> None:
+        self.writer.write(np.ascontiguousarray(im[..., ::-1]))  # OpenCV wants BGR
+
+    def close(self, ok: bool) -> None:
+        self.writer.release()
+
+
+class _FfmpegSink:
+    """Raw RGB frames piped to the ``video`` extra's ffmpeg, encoded as H.264."""
+
+    def __init__(self, tmp: Path, path: Path, fps: float, size: tuple[int, int], exe: str):
+        h, w = size
+        rate = Fraction(fps).limit_denominator(1_001_000)  # exact for 12, 24, 30000/1001 ...
+        gop = max(1, round(fps))  # a key frame every second: the viewer seeks frame by frame
+        cmd = [exe, "-hide_banner", "-loglevel", "error", "-y",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+               "-framerate", f"{rate.numerator}/{rate.denominator}", "-i", "pipe:0",
+               "-an", "-c:v", "libx264", "-preset", "medium", "-crf", "18", "-g", str(gop),
+               "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", str(tmp)]  # fmt: skip
+        self.path, self.exe = path, exe
+        # stderr goes to a file, not a pipe: a full pipe would block ffmpeg while we write.
+        self.err = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                     stderr=self.err)  # fmt: skip
+        self.broken = False
+
+    def write(self, im: np.ndarray) -> None:
+        if self.broken:
+            return
         try:
-            for im in arr:
-                writer.write(np.ascontiguousarray(im[..., ::-1]))  # OpenCV wants BGR
+            self.proc.stdin.write(np.ascontiguousarray(im).tobytes())
+        except BrokenPipeError:  # ffmpeg quit early; its message is read at close
+            self.broken = True
+
+    def close(self, ok: bool) -> None:
+        try:
+            with contextlib.suppress(BrokenPipeError):
+                self.proc.stdin.close()
+            if not ok:
+                self.proc.kill()
+            code = self.proc.wait()
+            self.err.seek(0)
+            message = self.err.read().decode("utf-8", "replace").strip()
         finally:
-            writer.release()
-    return path
+            self.err.close()
+        if ok and code != 0:
+            raise RuntimeError(
+                f"ffmpeg ({self.exe}) failed to write H.264 to {self.path} (exit {code}): "
+                f"{message[-1000:] or 'no message'}"
+            )
+
+
+class MovieWriter:
+    """A movie written a chunk of frames at a time, so a long video never has to be in memory.
+
+    ``.mp4``/``.m4v``: as :func:`write_mp4` (``codec``); ``.webm``: VP8 as :func:`write_webm`.
+    The file appears, complete, at :meth:`close` (atomically: an error or an interruption
+    leaves any earlier file of that name as it was). Odd sizes are padded to even ones.
+
+        with MovieWriter("out/sketch.mp4", fps=24) as movie:
+            for chunk in chunks:           # (t, 3, H, W) float in [0, 1]
+                movie.write(chunk)
+
+    Args:
+        path: the output file (``.mp4``, ``.m4v`` or ``.webm``).
+        fps: frame rate (> 0).
+        codec: for ``.mp4``, one of :data:`MP4_CODECS`.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, fps: float, codec: str = "auto") -> None:
+        path = _suffix("path", path, (".mp4", ".m4v", ".webm"))
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+            raise ValueError(f"fps must be a number > 0, got {fps!r}")
+        if codec not in MP4_CODECS:
+            raise ValueError(f"codec must be one of {', '.join(MP4_CODECS)}, got {codec!r}")
+        self.path, self.fps = path, float(fps)
+        self._kind = ("cv2", "VP80") if path.suffix.lower() == ".webm" else _mp4_backend(codec)
+        self._stack: contextlib.ExitStack | None = None
+        self._sink: Any = None
+        self._size: tuple[int, int] | None = None
+        self.frames = 0
+
+    def __enter__(self) -> MovieWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._abort()
+
+    def write(self, frames: torch.Tensor) -> None:
+        """Append frames (t, 3, H, W) float in [0, 1] (every chunk of the same size)."""
+        require_float("frames", require_tensor("frames", frames))
+        if frames.dim() != 4 or frames.shape[1] != 3:
+            raise ValueError(f"frames must have shape (t, 3, H, W), got {tuple(frames.shape)}")
+        self.write_uint8(to_uint8(frames))
+
+    def write_uint8(self, arr: np.ndarray) -> None:
+        """Append frames (t, H, W, 3) uint8."""
+        if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+            raise ValueError(f"frames must be (t, H, W, 3) uint8, got {arr.dtype} {arr.shape}")
+        if self._size is None:
+            self._open(arr.shape[1:3])
+        elif arr.shape[1:3] != self._size:
+            raise ValueError(f"every chunk must have frames of {self._size[1]}x{self._size[0]}, "
+                             f"got {arr.shape[2]}x{arr.shape[1]}")  # fmt: skip
+        try:
+            for im in _even(arr):
+                self._sink.write(im)
+        except BaseException:
+            self._abort()
+            raise
+        self.frames += len(arr)
+
+    def close(self) -> Path:
+        """Finish the file and put it in place; returns its path."""
+        if self._stack is None:
+            raise ValueError(f"no frames were written to {self.path}")
+        stack, self._stack = self._stack, None
+        try:
+            self._sink.close(ok=True)
+        except BaseException as exc:
+            stack.__exit__(type(exc), exc, exc.__traceback__)
+            raise
+        stack.close()  # fsync and rename into place
+        return self.path
+
+    def _open(self, size: tuple[int, int]) -> None:
+        self._size = tuple(size)
+        even = (size[0] + size[0] % 2, size[1] + size[1] % 2)
+        self._stack = contextlib.ExitStack()
+        tmp = self._stack.enter_context(atomic_target(self.path))
+        try:
+            kind, arg = self._kind
+            sink = _CvSink if kind == "cv2" else _FfmpegSink
+            self._sink = sink(tmp, self.path, self.fps, even, arg)
+        except BaseException as exc:
+            stack, self._stack = self._stack, None
+            stack.__exit__(type(exc), exc, exc.__traceback__)
+            raise
+
+    def _abort(self) -> None:
+        if self._stack is None:
+            return
+        stack, self._stack = self._stack, None
+        with contextlib.suppress(Exception):
+            self._sink.close(ok=False)
+        err = RuntimeError("aborted")
+        stack.__exit__(type(err), err, None)  # removes the temporary file
+
+
+def _mp4_backend(codec: str) -> tuple[str, str]:
+    """("ffmpeg", exe) for H.264, or ("cv2", "mp4v"), as ``codec`` and the installed extras say."""
+    exe = _ffmpeg_exe() if codec != "mp4v" else None
+    if exe is not None:
+        return "ffmpeg", exe
+    if codec == "h264":
+        raise ImportError(f"codec='h264' needs imageio-ffmpeg: {_INSTALL}")
+    if codec == "auto" and not _state["told_mp4v"]:
+        _state["told_mp4v"] = True
+        _log.warning(
+            "vecsketch: writing .mp4 as MPEG-4 Part 2 (mp4v), which browsers do not play; "
+            "%s for H.264",
+            _INSTALL,
+        )
+    return "cv2", "mp4v"
 
 
 def _ffmpeg_exe() -> str | None:
@@ -185,40 +362,6 @@ def _ffmpeg_exe() -> str | None:
         return imageio_ffmpeg.get_ffmpeg_exe()
     except RuntimeError:  # a platform without a bundled binary and no ffmpeg configured
         return None
-
-
-def _write_h264(path: Path, arr: np.ndarray, fps: float, exe: str) -> Path:
-    arr = _even(arr)
-    h, w = arr.shape[1:3]
-    rate = Fraction(fps).limit_denominator(1_001_000)  # exact for 12, 24, 30000/1001 ...
-    gop = max(1, round(fps))  # a key frame every second: the viewer seeks frame by frame
-    with atomic_target(path) as tmp:
-        cmd = [exe, "-hide_banner", "-loglevel", "error", "-y",
-               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-               "-framerate", f"{rate.numerator}/{rate.denominator}", "-i", "pipe:0",
-               "-an", "-c:v", "libx264", "-preset", "medium", "-crf", "18", "-g", str(gop),
-               "-pix_fmt", "yuv420p", "-movflags", "+faststart", "-f", "mp4", str(tmp)]  # fmt: skip
-        # stderr goes to a file, not a pipe: a full pipe would block ffmpeg while we write.
-        with tempfile.TemporaryFile() as err:
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                    stderr=err)  # fmt: skip
-            try:
-                for im in arr:
-                    proc.stdin.write(np.ascontiguousarray(im).tobytes())
-            except BrokenPipeError:  # ffmpeg quit early; its message is read below
-                pass
-            finally:
-                with contextlib.suppress(BrokenPipeError):
-                    proc.stdin.close()
-                code = proc.wait()
-            err.seek(0)
-            message = err.read().decode("utf-8", "replace").strip()
-        if code != 0:
-            raise RuntimeError(
-                f"ffmpeg ({exe}) failed to write H.264 to {path} (exit {code}): "
-                f"{message[-1000:] or 'no message'}"
-            )
-    return path
 
 
 def _mp4_boxes(data: bytes, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
@@ -335,19 +478,9 @@ def write_mp4(
     if codec not in MP4_CODECS:
         raise ValueError(f"codec must be one of {', '.join(MP4_CODECS)}, got {codec!r}")
     arr, rate = _frames(source, fps, scale, background, need_fps=True)
-    exe = _ffmpeg_exe() if codec != "mp4v" else None
-    if exe is not None:
-        return _write_h264(path, arr, rate, exe)
-    if codec == "h264":
-        raise ImportError(f"codec='h264' needs imageio-ffmpeg: {_INSTALL}")
-    if codec == "auto" and not _state["told_mp4v"]:
-        _state["told_mp4v"] = True
-        _log.warning(
-            "vecsketch: writing .mp4 as MPEG-4 Part 2 (mp4v), which browsers do not play; "
-            "%s for H.264",
-            _INSTALL,
-        )
-    return _write_cv2(path, arr, rate, "mp4v")
+    with MovieWriter(path, fps=rate, codec=codec) as movie:
+        movie.write_uint8(arr)
+    return path
 
 
 def write_webm(
@@ -364,7 +497,9 @@ def write_webm(
     """
     path = _suffix("path", path, (".webm",))
     arr, rate = _frames(source, fps, scale, background, need_fps=True)
-    return _write_cv2(path, arr, rate, "VP80")
+    with MovieWriter(path, fps=rate) as movie:
+        movie.write_uint8(arr)
+    return path
 
 
 def gif_durations(num_frames: int, fps: float) -> list[int]:

@@ -1,0 +1,165 @@
+"""``vecsketch sketch`` on a clip longer than --chunk-frames: chunks sketched one after another,
+a line per chunk, checkpoints per chunk, --resume from the first unfinished chunk (also after a
+real SIGTERM), outputs written a chunk at a time (no GIFs)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from vecsketch import SketchVideo, export
+from vecsketch import cli as cli_module
+from vecsketch.cli import main
+from vecsketch.data import synthetic_clip
+
+pytestmark = pytest.mark.filterwarnings("ignore:no CLIP weights")
+
+FRAMES = 20
+# 2 chunks: frames 0-11 and 8-19; step budgets only, so every run does the same work.
+ARGS = ["--size", "32", "--strokes", "4", "--steps", "12", "--warmup-steps", "2",
+        "--atlas-steps", "5", "--frames-per-step", "2", "--checkpoint-every", "2",
+        "--chunk-frames", "12", "--chunk-overlap", "4", "--threads", "1"]  # fmt: skip
+
+
+ENV = dict(VECSKETCH_CLIP_WEIGHTS=None, VECSKETCH_DEBUG=None)
+
+
+@pytest.fixture(scope="module")
+def isolated(tmp_path_factory):
+    """No CLIP weights from the environment or ~/.cache/clip; a private flow cache."""
+    root = tmp_path_factory.mktemp("env")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HOME", str(root / "home"))
+        mp.setenv("VECSKETCH_CACHE", str(root / "cache"))
+        for name in ENV:
+            mp.delenv(name, raising=False)
+        yield root
+
+
+@pytest.fixture(scope="module")
+def clip_dirs(tmp_path_factory, isolated) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("long")
+    clip = synthetic_clip(frames=FRAMES, size=40, seed=3)
+    export.write_png_frames(clip.frames, root / "frames")
+    export.write_png_frames(clip.masks.float().expand(-1, 3, -1, -1), root / "masks")
+    return root / "frames", root / "masks"
+
+
+@pytest.fixture(scope="module")
+def whole(clip_dirs, tmp_path_factory) -> tuple[Path, str, str]:
+    """A long-clip run never stopped: its folder, stdout and stderr."""
+    out = tmp_path_factory.mktemp("whole") / "out"
+    o, e = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+        assert main(_sketch(clip_dirs, out)) == 0
+    return out, o.getvalue(), e.getvalue()
+
+
+def _files(folder: Path) -> set[str]:
+    return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+
+
+def _sketch(clip_dirs, out: Path, *extra: str) -> list[str]:
+    frames, masks = clip_dirs
+    return ["sketch", str(frames), "--masks", str(masks), "--out", str(out), *ARGS, *extra]
+
+
+def test_long_clip_in_chunks_writes_every_output_and_resumes(clip_dirs, whole, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(whole[0], out)
+    stdout, stderr = whole[1:]
+    assert "long clip: 2 chunks of up to 12 frames, 4 shared by neighbours" in stdout
+    for k, frames in enumerate(["0-11", "8-19"]):  # a line per chunk
+        assert f"chunk {k + 1}/2: frames {frames} of {FRAMES}: done in" in stderr
+    assert "no GIFs" in stdout
+    video = SketchVideo.load(out / "sketch.npz")
+    assert video.points.shape == (FRAMES, 4, 4, 2) and torch.isfinite(video.points).all()
+    files = _files(out)
+    assert sum(f.startswith("png/") for f in files) == FRAMES
+    assert sum(f.startswith("svg/") for f in files) == FRAMES
+    assert {"sketch.mp4", "input.webm", "overlay.mp4", "preview.png", "index.html"} <= files
+    assert not any(f.endswith(".gif") for f in files) and "atlas.pt" not in files
+    for k in range(2):
+        assert f"checkpoints/chunk_{k:03d}/result.pt" in files
+        assert f"checkpoints/chunk_{k:03d}/atlas.pt" in files
+    # The CLI knows every file it wrote (else --force would leave some behind).
+    assert {p.relative_to(out).as_posix() for p in cli_module._run_outputs(out)} == files
+
+    # --resume of a finished run loads every chunk: nothing is sketched again
+    assert main(_sketch(clip_dirs, out, "--resume")) == 0
+    err = capsys.readouterr().err
+    assert err.count("finished earlier, loaded from") == 2 and "done in" not in err
+    assert torch.equal(SketchVideo.load(out / "sketch.npz").points, video.points)
+    assert _files(out) == files
+
+    # --force as one piece (a chunk as long as the clip): no file of the chunked run is left
+    assert main(_sketch(clip_dirs, out, "--force", "--chunk-frames", str(FRAMES), "--quiet")) == 0
+    assert "long clip" not in capsys.readouterr().out
+    assert not (out / "checkpoints" / "chunk_000").exists() and (out / "atlas.pt").is_file()
+    assert not (out / "checkpoints" / "chunks.json").exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--chunk-overlap", "5"], "--chunk-frames must be at least 3 x --chunk-overlap"),
+    (["--chunk-overlap", "12"], "--chunk-overlap must be smaller than --chunk-frames"),
+    (["--frame-wise"], "--frame-wise is not sketched in chunks"),
+    (["--atlas", "atlas.pt"], "--atlas is one atlas of the whole clip"),
+])  # fmt: skip
+def test_bad_long_clip_options_are_one_line(clip_dirs, tmp_path, capsys, extra, message):
+    capsys.readouterr()
+    (tmp_path / "atlas.pt").write_bytes(b"")
+    extra = [str(tmp_path / e) if e == "atlas.pt" else e for e in extra]
+    assert main(_sketch(clip_dirs, tmp_path / "out", *extra)) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" not in line]
+    assert len(err) == 1 and err[0].startswith("vecsketch sketch: error: ") and message in err[0]
+    assert not (tmp_path / "out" / "checkpoints").exists()  # refused before any training
+
+
+def _env(tmp: Path) -> dict[str, str]:
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("VECSKETCH_CLIP_WEIGHTS", "VECSKETCH_DEBUG")
+    }
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env.update(HOME=str(tmp / "home"), VECSKETCH_CACHE=str(tmp / "cache"),
+               PYTHONPATH=os.pathsep.join([src, env.get("PYTHONPATH", "")]),
+               OMP_WAIT_POLICY="PASSIVE", VECSKETCH_RASTER_BACKEND="torch")  # fmt: skip
+    return env
+
+
+def test_sigterm_in_chunk_2_then_resume_gives_the_uninterrupted_result(clip_dirs, whole, tmp_path):
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "vecsketch", *_sketch(clip_dirs, out), "--quiet"]
+    proc = subprocess.Popen(command, env=_env(tmp_path), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    ckpt = out / "checkpoints" / "chunk_001" / "sketch.pt"
+    try:
+        while not ckpt.exists() and proc.poll() is None:  # chunk 2's main phase has started
+            time.sleep(0.01)
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "run the same command with --resume to continue" in err
+    assert (out / "checkpoints" / "chunk_000" / "result.pt").is_file()
+    assert not (out / "checkpoints" / "chunk_001" / "result.pt").exists()  # stopped inside it
+    r = subprocess.run([*command, "--resume"], env=_env(tmp_path), capture_output=True,
+                       text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert torch.equal(SketchVideo.load(out / "sketch.npz").points,
+                       SketchVideo.load(whole[0] / "sketch.npz").points)  # fmt: skip
