@@ -21,6 +21,7 @@ from vecsketch import SketchVideo, export
 from vecsketch import cli as cli_module
 from vecsketch.cli import main
 from vecsketch.data import synthetic_clip
+from vecsketch.video import read_image as load_image
 
 pytestmark = pytest.mark.filterwarnings("ignore:no CLIP weights")
 
@@ -163,3 +164,25 @@ def test_sigterm_in_chunk_2_then_resume_gives_the_uninterrupted_result(clip_dirs
     assert r.returncode == 0, r.stderr
     assert torch.equal(SketchVideo.load(out / "sketch.npz").points,
                        SketchVideo.load(whole[0] / "sketch.npz").points)  # fmt: skip
+
+
+def test_apply_exports_a_long_sketch_a_chunk_at_a_time(tmp_path, capsys, isolated):
+    from vecsketch.export.demo import demo_sketch
+
+    clip = synthetic_clip(frames=60, size=24, seed=1)  # longer than the default chunk of 50
+    demo_sketch(clip).save(tmp_path / "in" / "sketch.npz")
+    export.write_png_frames(clip.frames, tmp_path / "frames")
+    export.write_png_frames(clip.frames.flip(-1), tmp_path / "plate")  # a background video
+    out = tmp_path / "out"
+    assert main(["apply", str(tmp_path / "in" / "sketch.npz"), "--out", str(out), "--input",
+                 str(tmp_path / "frames"), "--background", str(tmp_path / "plate")]) == 0  # fmt: skip
+    assert "long sketch (60 frames): no GIFs" in capsys.readouterr().out
+    files = _files(out)
+    assert not any(f.endswith(".gif") for f in files)
+    assert {"overlay.mp4", "input.webm", "on_background.mp4", "index.html"} <= files
+    assert sum(f.startswith("on_background/") for f in files) == 60
+    # frame 55 over the background: the same as compositing it alone
+    video = SketchVideo.load(out / "sketch.npz")
+    want = export.on_background(video, clip.frames.flip(-1))[55]
+    got = load_image(out / "on_background" / "frame_00055.png")
+    assert (got - want).abs().max() <= 1.01 / 255

@@ -98,7 +98,7 @@ def test_bad_chunk_settings_are_refused(clip, chunk, overlap, match):
 def test_bad_arguments_are_refused(clip, tmp_path):
     with pytest.raises(TypeError, match="overlap must be an int"):
         plan_chunks(30, 12, 4.0)
-    with pytest.raises(ValueError, match="stitch must be one of blend, previous, next"):
+    with pytest.raises(ValueError, match="stitch must be one of next, previous, blend"):
         long_sketch(clip, stitch="mean")
     with pytest.raises(ValueError, match="frame_wise sketches have no strokes to carry"):
         long_sketch(clip, small(frame_wise=True))
@@ -281,3 +281,64 @@ def test_frames_are_read_a_chunk_at_a_time_from_disk(clip, tmp_path):
     assert reads == [(0, 10), (10, 17), (17, 23), (23, 30)]
     in_memory = long_sketch(load_clip(folder), atlas=StillAtlas)
     assert torch.equal(from_disk.points, in_memory.points)
+
+
+# -- torch.distributed: chunks in turn, each data-parallel; rank 0 alone writes ----------------
+
+
+def _dist_clip():
+    return synthetic_clip(frames=14, size=32, seed=4, dtype=torch.float64)
+
+
+def _dist_config():
+    return small(steps=4, warmup_steps=3, frames_per_step=4, dtype="float64")
+
+
+def _dist_worker(rank: int, store: str, out: str, ckdir: str) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    import vecsketch.long_clip as long_clip
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    try:
+        if rank == 1:  # a second writer would race rank 0 for the same files
+
+            def refuse(*args, **kwargs):
+                raise AssertionError("rank 1 wrote a file")
+
+            long_clip.save_checkpoint = long_clip.write_text_atomic = refuse
+        clip = _dist_clip()
+        video = sketch_long_clip(clip, _dist_config(), chunk_frames=6, overlap=2,
+                                 atlas=AffineAtlas, checkpoint_dir=ckdir, progress=False)  # fmt: skip
+        torch.save({"points": video.points}, f"{out}.{rank}")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_processes_sketch_the_chunks_as_one(tmp_path):
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    args = (str(tmp_path / "store"), str(tmp_path / "run"), str(tmp_path / "ck"))
+    procs = [ctx.Process(target=_dist_worker, args=(r, *args)) for r in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=240)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+            pytest.fail("a distributed worker hung")
+        assert p.exitcode == 0, f"worker exited with {p.exitcode}"
+    two = [torch.load(f"{tmp_path / 'run'}.{r}", weights_only=True)["points"] for r in range(2)]
+    clip = _dist_clip()
+    one = sketch_long_clip(clip, _dist_config(), chunk_frames=6, overlap=2, atlas=AffineAtlas,
+                           process_group=None, progress=False)  # fmt: skip
+    assert len(plan_chunks(14, 6, 2)) == 3
+    assert torch.equal(two[0], two[1])  # every rank ends with the same strokes
+    torch.testing.assert_close(two[0], one.points, rtol=0, atol=1e-9)
+    assert all((chunk_folder(tmp_path / "ck", k) / "result.pt").is_file() for k in range(3))

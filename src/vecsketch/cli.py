@@ -14,7 +14,8 @@ after a run the folder holds exactly what that run wrote (beside any files of th
 A clip longer than ``--chunk-frames`` is sketched in overlapping chunks
 (:func:`vecsketch.long_clip.sketch_long_clip`): a line per chunk, checkpoints per chunk in
 ``--out/checkpoints/chunk_003/``, ``--resume`` from the first unfinished chunk; its frames are
-read, and its previews written, a chunk at a time (no GIFs, no atlas outputs: docs/long-clips).
+read, and its previews written, a chunk at a time (no GIFs, no atlas outputs; see
+docs/getting-started.md, "Long clips").
 
 User errors are one line on stderr (exit status 2). Anything else is a bug in vecsketch: its
 traceback is kept, followed by a line asking to report it (exit status 1). ``VECSKETCH_DEBUG=1``

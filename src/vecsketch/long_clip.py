@@ -4,7 +4,7 @@
     chunk 0  = VideoSketcher.fit(frames [0, e_0))                     its own atlas, flow, init
     chunk k  = VideoSketcher.fit(frames [e_{k-1} - O, e_k),
                                  anchor = chunk k-1's strokes in the O shared frames)
-    video    = stitch_chunks(chunks)                    the shared frames cross-faded
+    video    = stitch_chunks(chunks)                    the shared frames from chunk k
 
 Every chunk trains its own atlas and computes its own flow, so memory follows the chunk, not the
 clip: a :class:`~vecsketch.video.ClipReader` decodes a chunk's frames when it is sketched, the
@@ -12,9 +12,11 @@ overlap frames are kept from the previous chunk, and only the strokes (T x N x 8
 whole clip are held. Stroke identity carries across chunks through a
 :class:`~vecsketch.StrokeAnchor`: the strokes of a chunk's first O frames start from the previous
 chunk's result there (the other frames from them, carried along the optical flow) and an
-:class:`~vecsketch.losses.AnchorLoss` holds them to it; the stitched video cross-fades the shared
-frames from one chunk's strokes to the next's with smooth weights (``stitch="blend"``), or takes
-them from one chunk (``"previous"``, ``"next"``): docs/benchmarks.md measures the seams.
+:class:`~vecsketch.losses.AnchorLoss` holds them to it. The stitched video takes the shared
+frames from the later chunk (``stitch="next"``: optimised with the rest of that chunk and held
+to the earlier one's, it had the least flicker and jitter at the seams), from the earlier one
+(``"previous"``), or cross-fades them from one chunk's strokes to the next's with smoothstep
+weights (``"blend"``): docs/benchmarks.md measures the three.
 
 Chunks run one after another: chunk k+1 starts from chunk k's result. Inside a chunk the
 sketcher runs data-parallel over a ``torch.distributed`` process group as usual (every process
@@ -61,8 +63,9 @@ __all__ = [
 #: Frames per chunk (the paper's clips are 50 frames) and frames shared by neighbouring chunks.
 DEFAULT_CHUNK_FRAMES = 50
 DEFAULT_OVERLAP = 8
-#: How the shared frames are stitched: a smooth cross-fade, or the earlier / later chunk's.
-STITCH_MODES = ("blend", "previous", "next")
+#: How the shared frames are stitched: the later chunk's (the default), the earlier chunk's, or
+#: a smooth cross-fade from one to the other.
+STITCH_MODES = ("next", "previous", "blend")
 
 _PLAN_FILE = "chunks.json"
 _RESULT_FILE = "result.pt"
@@ -157,15 +160,15 @@ def _blend_weights(n: int, dtype: torch.dtype) -> torch.Tensor:
 
 
 def stitch_chunks(
-    chunks: Sequence[ChunkResult], *, mode: str = "blend"
+    chunks: Sequence[ChunkResult], *, mode: str = "next"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The whole clip's strokes from its chunks' (in order, as :func:`plan_chunks` cut them).
 
     Args:
         chunks: the chunks' results; chunk k+1 starts inside chunk k (the shared frames).
-        mode: ``"blend"``: the shared frames cross-fade from chunk k's strokes to chunk k+1's
-            with smoothstep weights (positions and widths); ``"previous"`` / ``"next"``: the
-            shared frames are chunk k's / chunk k+1's.
+        mode: ``"next"`` / ``"previous"``: the frames chunk k shares with chunk k+1 are chunk
+            k+1's / chunk k's; ``"blend"``: they cross-fade from chunk k's strokes to chunk
+            k+1's with smoothstep weights (positions and widths).
     Returns:
         points (T, N, 4, 2) and widths (T, N), T = the last chunk's stop.
     """
@@ -315,7 +318,7 @@ def sketch_long_clip(
     max_frames: int | None = None,
     chunk_frames: int = DEFAULT_CHUNK_FRAMES,
     overlap: int = DEFAULT_OVERLAP,
-    stitch: str = "blend",
+    stitch: str = "next",
     anchor_weight: float = 1.0,
     checkpoint_dir: str | os.PathLike | None = None,
     resume: bool = False,
