@@ -59,10 +59,18 @@ def clip_dirs(tmp_path_factory, isolated) -> tuple[Path, Path]:
 @pytest.fixture(scope="module")
 def whole(clip_dirs, tmp_path_factory) -> tuple[Path, str, str]:
     """A long-clip run never stopped: its folder, stdout and stderr."""
+    from vecsketch.raster import set_backend
+
     out = tmp_path_factory.mktemp("whole") / "out"
     o, e = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
-        assert main(_sketch(clip_dirs, out)) == 0
+    # the subprocesses below draw with the tensor path (no numba compile): so does this run (the
+    # two backends agree to rounding, not bits)
+    previous = set_backend("torch")
+    try:
+        with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+            assert main(_sketch(clip_dirs, out)) == 0
+    finally:
+        set_backend(previous)
     return out, o.getvalue(), e.getvalue()
 
 
