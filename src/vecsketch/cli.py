@@ -668,11 +668,11 @@ def cmd_demo(args) -> int:
     # Step budgets throughout (no time limits), so the demo gives the same sketch everywhere.
     if args.quick:
         clip = synthetic_clip(frames=8, size=64)
-        cfg = SketchConfig(num_strokes=12, steps=20, warmup_steps=20, atlas_steps=150,
+        cfg = SketchConfig(num_strokes=12, steps=20, atlas_steps=150,
                            progress=not args.quiet)  # fmt: skip
     else:
         clip = synthetic_clip(frames=24, size=128)
-        cfg = SketchConfig(num_strokes=32, steps=300, warmup_steps=150, atlas_steps=1200,
+        cfg = SketchConfig(num_strokes=32, steps=300, atlas_steps=1200,
                            progress=not args.quiet)  # fmt: skip
     print(f"demo: the synthetic clip, {clip.num_frames} frames of {clip.height}x{clip.width}")
     for name in ("recolor", "width_scale", "scale", "fill", "background"):
