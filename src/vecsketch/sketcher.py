@@ -573,8 +573,7 @@ class VideoSketcher:
             terms["region"] = (ObjectRegionLoss(region, margin=c.region_margin), c.w_region)
         if c.w_shape > 0:
             # strokes may bend, but not grow past a few times their initial length
-            h, w = clip.height, clip.width
-            start = c.stroke_length * max(h, w) if c.init == "contours" else 6 * c.init_step * max(h, w)
+            start = _initial_length(c, clip.height, clip.width)
             terms["shape"] = (StrokeShapeLoss(max_length=c.max_length_factor * start), c.w_shape)
         for name, (loss, weight) in self.extra_losses.items():
             if weight:
@@ -889,7 +888,7 @@ class _Reanchor:
                                    self.colors.expand(points.shape[0], -1, -1), height=h, width=w)
             res = reanchor_strokes(points.detach(), contours=self.contours, distance=self.distance,
                                    ink=ink(drawn), motion=self.motion,
-                                   length=c.stroke_length * max(h, w),
+                                   length=_initial_length(c, h, w),
                                    max_fraction=c.reanchor_fraction, generator=g)  # fmt: skip
             new = res.points
             if self.group is not None:  # every process continues from rank 0's choice
@@ -950,6 +949,13 @@ def _broadcast(group: object, x: torch.Tensor) -> torch.Tensor:
     x = x.contiguous().clone()
     broadcast_tensors([x], group)
     return x
+
+
+def _initial_length(config: SketchConfig, height: int, width: int) -> float:
+    """A new stroke's length in pixels: ``stroke_length`` of the canvas (contour strokes), or
+    the typical span of the paper's three random-walk steps."""
+    side = max(height, width)
+    return config.stroke_length * side if config.init == "contours" else 6 * config.init_step * side
 
 
 def _needs_images(loss: torch.nn.Module) -> bool:
