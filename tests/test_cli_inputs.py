@@ -405,3 +405,47 @@ def test_a_decompression_bomb_background_is_one_line(tmp_path, capsys):
                  "--background", str(bomb)]) == 2  # fmt: skip
     line = _one_error_line(capsys, "apply")
     assert "10,000,000,000 pixels" in line and "bomb.png" in line
+
+
+def _probe_many(out: str, times: int, start, errors) -> None:
+    start.wait()  # both processes probe in the same moment, as torchrun's ranks do
+    try:
+        for _ in range(times):
+            cli_module._prepare_out(out, force=True)
+    except cli_module.CliError as exc:
+        errors.put(str(exc))
+
+
+def test_processes_probing_one_out_at_once_do_not_collide(tmp_path):
+    # torchrun starts every rank at once and each checks --out: one probe file name for all
+    # made one rank's unlink fail ("not writable: No such file or directory").
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    out = tmp_path / "o"
+    out.mkdir()
+    start, errors = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_probe_many, args=(str(out), 300, start, errors)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert errors.empty(), errors.get()
+    assert list(out.iterdir()) == []
+
+
+def test_a_peer_process_stopping_is_one_line(monkeypatch, capsys):
+    # Under torchrun, a rank whose collective fails because another rank stopped says so in one
+    # line instead of a traceback and a bug report.
+    monkeypatch.setattr(cli_module, "_start_distributed", lambda args: True)
+    monkeypatch.setattr("torch.distributed.destroy_process_group", lambda: None)
+
+    def dies(args):
+        raise RuntimeError("[gloo/transport/tcp/pair.cc:553] Connection closed by peer [127.0.0.1]:1")
+
+    monkeypatch.setattr(cli_module, "cmd_sketch", dies)
+    assert main(["sketch", "x", "--out", "y"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vecsketch sketch: error: another process of this run stopped (its message "
+                   "is above); this one stops too"]  # fmt: skip

@@ -34,6 +34,7 @@ import sys
 import threading
 import time
 import traceback
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -350,7 +351,8 @@ def _prepare_out(path: str, *, resume: bool = False, force: bool = False,
         raise CliError(f"--out {out} is a file, not a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(out / _PROBE, b"").unlink()
+        # One probe name per process: under torchrun every rank probes the same folder at once.
+        write_bytes_atomic(out / f"{_PROBE}-{os.getpid()}-{uuid.uuid4().hex[:8]}", b"").unlink()
     except OSError as exc:
         raise CliError(f"--out {out} is not writable: {exc.strerror or exc}") from None
     clean_stale_temporaries(out)
@@ -792,6 +794,14 @@ def _barrier() -> None:
         dist.barrier()
 
 
+def _peer_stopped(exc: BaseException) -> bool:
+    """Whether ``exc`` is a collective failing because another rank's process went away."""
+    text = str(exc).lower()
+    return isinstance(exc, RuntimeError) and any(
+        cue in text for cue in ("closed by peer", "connection reset", "broken pipe")
+    )
+
+
 def _start_distributed(args) -> bool:
     """Join the process group ``torchrun`` (or Slurm with the same variables) describes:
     ``WORLD_SIZE`` > 1 in the environment. Backend gloo for the CPU, NCCL for CUDA (one GPU per
@@ -846,6 +856,11 @@ def main(argv: list[str] | None = None) -> int:
         if _is_user_error(exc):
             print(f"vecsketch {args.command}: error: {msg}", file=sys.stderr)
             return 2
+        if started and _peer_stopped(exc):
+            # Not this process's fault: another rank stopped (its own message says why).
+            print(f"vecsketch {args.command}: error: another process of this run stopped "
+                  f"(its message is above); this one stops too", file=sys.stderr)  # fmt: skip
+            return 1
         traceback.print_exc()
         print(f"vecsketch {args.command}: internal error: {type(exc).__name__}: {msg}; "
               f"{BUG_REPORT}", file=sys.stderr)  # fmt: skip
