@@ -472,6 +472,17 @@ def test_export_writes_pictures(tiny_clip, tmp_path):
         "frame_0000_alpha.png",
     ):
         assert files[name].is_file() and files[name].stat().st_size > 0, name
+    # The atlas videos are written like the sketch's MP4s: H.264 (browsers play it) with the
+    # ``video`` extra, every frame there.
+    import importlib.util
+
+    from vecsketch.export.previews import mp4_codec
+    from vecsketch.video import load_clip
+
+    for name in ("reconstruction.mp4", "alpha.mp4", "comparison.mp4"):
+        if importlib.util.find_spec("imageio_ffmpeg") is not None:
+            assert mp4_codec(files[name]).startswith("avc1."), name
+        assert load_clip(files[name]).num_frames == tiny_clip.num_frames, name
 
 
 # ----------------------------------------------------------------------------- slow targets

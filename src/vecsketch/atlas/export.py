@@ -4,7 +4,8 @@
 
 - ``reconstruction.mp4``: the reconstructed clip; ``comparison.mp4``: input | reconstruction
   (when the clip is given);
-- ``alpha.mp4``: the foreground alpha as grey levels;
+- ``alpha.mp4``: the foreground alpha as grey levels (the videos are H.264 with the ``video``
+  extra, like the sketch's: :func:`vecsketch.export.write_mp4`);
 - ``atlas_foreground.png`` / ``atlas_background.png``: the atlas textures over [-1, 1]^2, and
   ``atlas_foreground_used.png``: the foreground texture where some foreground pixel of the clip
   lands (alpha > 0.5), checkerboard elsewhere;
@@ -27,7 +28,7 @@ import torch
 
 from vecsketch.atomic import write_text_atomic
 from vecsketch.imaging import pixel_centres
-from vecsketch.video import Clip, write_image, write_video
+from vecsketch.video import Clip, write_image
 
 if TYPE_CHECKING:  # the model imports this module (LayeredAtlas.export); only its type is used
     from vecsketch.atlas.model import LayeredAtlas
@@ -100,11 +101,14 @@ def export_atlas(
     rec_t, alp_t = torch.stack(rec), torch.stack(alp)
     rate = fps if fps is not None else (clip.fps if clip is not None else 24.0)
     if videos:
-        written["reconstruction.mp4"] = write_video(out / "reconstruction.mp4", rec_t, rate)
-        written["alpha.mp4"] = write_video(out / "alpha.mp4", alp_t, rate)
+        # The sketch's own MP4 writer: H.264 (browsers play it) with the ``video`` extra.
+        from vecsketch.export.previews import write_mp4
+
+        written["reconstruction.mp4"] = write_mp4(rec_t, out / "reconstruction.mp4", fps=rate)
+        written["alpha.mp4"] = write_mp4(alp_t.expand(-1, 3, -1, -1), out / "alpha.mp4", fps=rate)
         if clip is not None:
             both = torch.cat((clip.frames.detach().cpu().to(rec_t.dtype), rec_t), dim=3)
-            written["comparison.mp4"] = write_video(out / "comparison.mp4", both, rate)
+            written["comparison.mp4"] = write_mp4(both, out / "comparison.mp4", fps=rate)
     if frames is None:
         frames = sorted({0, atlas.num_frames // 2, atlas.num_frames - 1})
     for t in frames:
