@@ -44,8 +44,10 @@ def test_a_writer_that_writes_nothing_is_an_error(tmp_path):
     assert not (tmp_path / "x.bin").exists()
 
 
-def test_killed_writer_leftover_is_cleaned_but_live_ones_are_kept(tmp_path):
-    # A process that is killed (SIGKILL) in the middle of a write leaves its temporary behind.
+@pytest.mark.parametrize("name", ["video.mp4", "data", "archive.tar.gz", ".hidden"])
+def test_killed_writer_leftover_is_cleaned_but_live_ones_are_kept(tmp_path, name):
+    # A process that is killed (SIGKILL) in the middle of a write leaves its temporary behind,
+    # whatever the target's suffix (none: the name ends in the writer's pid).
     code = (
         "import os, sys\n"
         "from vecsketch.atomic import atomic_target\n"
@@ -53,14 +55,16 @@ def test_killed_writer_leftover_is_cleaned_but_live_ones_are_kept(tmp_path):
         "    tmp.write_bytes(b'partial')\n"
         "    os.kill(os.getpid(), 9)\n"
     )
-    target = tmp_path / "out" / "video.mp4"
+    target = tmp_path / "out" / name
     proc = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True)
     assert proc.returncode != 0
     left = [p for p in target.parent.iterdir() if TEMP_MARKER in p.name]
     assert len(left) == 1 and not target.exists()
     live = target.parent / f".other{TEMP_MARKER}{os.getpid()}.png"  # this process is alive
     live.write_bytes(b"in progress")
+    (target.parent / f".bare{TEMP_MARKER}{os.getpid()}").write_bytes(b"in progress")  # alive
     removed = clean_stale_temporaries(tmp_path)
     assert removed == left
     assert live.exists() and not left[0].exists()
+    assert (target.parent / f".bare{TEMP_MARKER}{os.getpid()}").exists()
     assert clean_stale_temporaries(tmp_path / "missing") == []

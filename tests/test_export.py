@@ -782,6 +782,10 @@ def test_contact_sheet_places_input_sketch_and_overlay():
     assert torch.allclose(only, E.render(v, [1])[0])
     with pytest.raises(ValueError, match="frames must be indices"):
         E.contact_sheet(v, frames=[7])
+    # indices as render takes them: -1 is the last frame
+    assert torch.equal(E.contact_sheet(v, clip, frames=[-1]), E.contact_sheet(v, clip, frames=[4]))
+    with pytest.raises(ValueError, match="at least one frame"):
+        E.contact_sheet(v, frames=[])
     with pytest.raises(ValueError, match="clip_frames must have shape"):
         E.contact_sheet(v, torch.rand(5, 3, 8, 8))
 

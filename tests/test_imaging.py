@@ -131,6 +131,17 @@ def test_gaussian_blur_rejects_bad_widths(kwargs, word):
 
 
 # --------------------------------------------------------------------------- one owner
+def test_gradient_magnitude_by_hand_and_rejects_non_grey_images():
+    step = torch.zeros(1, 1, 3, 4, dtype=torch.float64)
+    step[..., 2:] = 1.0  # a 0 -> 1 step between columns 1 and 2: 0.5 on both sides
+    g = imaging.gradient_magnitude(step, eps=0.0)
+    assert torch.equal(g[0, 0], torch.tensor([[0.0, 0.5, 0.5, 0.0]] * 3, dtype=torch.float64))
+    for bad, word in [(torch.rand(1, 3, 4, 4), "shape"), (torch.rand(2, 5, 5), "shape"),
+                      (torch.ones(1, 1, 4, 4, dtype=torch.int64), "float"), ([[0.0]], "Tensor")]:  # fmt: skip
+        with pytest.raises((TypeError, ValueError), match=word):
+            imaging.gradient_magnitude(bad)
+
+
 def test_old_names_are_the_one_implementation():
     from vecsketch.losses import filters, ink_map
     from vecsketch.metrics import ink as metrics_ink

@@ -18,6 +18,7 @@ from vecsketch.init import (
     cross_frame_init,
     fallback_saliency,
     framewise_init,
+    otsu_threshold,
     random_walk_strokes,
     sample_points,
     sampling_probabilities,
@@ -90,6 +91,37 @@ def test_xdog_polarity_shapes_and_dtypes():
 
 
 # --------------------------------------------------------------------------- sampling
+def _otsu_variances(v: np.ndarray, bins: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """skimage's definition, written out: for every bin centre t, the between-class variance
+    w0 w1 (mu0 - mu1)^2 of the classes {bins <= t} and {bins > t} of a ``bins``-bin histogram
+    over [min, max]. Returns (centres[:-1], variances)."""
+    hist, edges = np.histogram(v, bins=bins, range=(v.min(), v.max()))
+    centres = (edges[:-1] + edges[1:]) / 2
+    var = np.zeros(bins - 1)
+    for i in range(bins - 1):
+        a, b = hist[: i + 1], hist[i + 1 :]
+        if a.sum() and b.sum():
+            mu0 = (a * centres[: i + 1]).sum() / a.sum()
+            mu1 = (b * centres[i + 1 :]).sum() / b.sum()
+            var[i] = a.sum() * b.sum() * (mu0 - mu1) ** 2
+    return centres[:-1], var
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.05, 0.45), st.floats(0.55, 0.95))
+def test_otsu_threshold_matches_the_definition(seed, low, high):
+    g = np.random.default_rng(seed)
+    v = np.concatenate([g.normal(low, 0.05, 300), g.normal(high, 0.05, 200)])
+    got = float(otsu_threshold(torch.from_numpy(v)[None])[0])
+    centres, var = _otsu_variances(v)
+    i = int(np.argmin(np.abs(centres - got)))
+    assert abs(centres[i] - got) < 1e-9  # a bin centre...
+    # ...of the largest between-class variance (empty bins between the modes tie exactly)
+    assert var[i] == pytest.approx(var.max(), rel=1e-9)
+    row = torch.tensor([[0.1, 0.2, 0.8, 0.9, 0.85, 0.15]], dtype=torch.float64)
+    t = float(otsu_threshold(row)[0])
+    assert 0.2 <= t < 0.8  # the gap between the two groups (it gave 0.10)
+
+
 def test_sampling_probabilities_are_the_tempered_softmax_of_positive_pixels():
     m = torch.zeros(6, 7, dtype=torch.float64)
     m[0, :4] = 1.0

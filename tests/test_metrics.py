@@ -395,6 +395,10 @@ def test_canny_baseline_shapes(clip):
     everywhere = canny_sketch(clip, masked=False)
     assert (everywhere[:, :1] == 0).sum() > edges.sum()
     assert torch.equal(canny_edges(clip), edges)
+    # blur is a sigma, refused as a bool (as flicker's): True is not "sigma 1"
+    for bad in (True, -1.0, "2"):
+        with pytest.raises(ValueError, match="blur must be a Gaussian sigma"):
+            canny_edges(clip, blur=bad)
 
 
 def test_clip_similarity_on_a_tiny_random_tower(clip, perfect):

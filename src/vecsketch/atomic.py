@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -105,8 +106,9 @@ def clean_stale_temporaries(folder: str | os.PathLike, *, recursive: bool = True
     removed = []
     pattern = f".*{TEMP_MARKER}*"
     for p in folder.rglob(pattern) if recursive else folder.glob(pattern):
-        pid_text = p.name.split(TEMP_MARKER, 1)[1]
-        digits = "".join(ch for ch in pid_text[: len(pid_text) - len(p.suffix)] if ch.isdigit())
+        # ".{stem}.vstmp{pid}{suffix}": the writer's pid is the digits right after the marker
+        # (a target without a suffix ends in them).
+        digits = re.match(r"\d*", p.name.rsplit(TEMP_MARKER, 1)[1]).group()
         if not digits or not p.is_file():
             continue
         if _process_alive(int(digits)):  # our own or a concurrent writer's

@@ -8,7 +8,7 @@ Accepted (case and surrounding spaces ignored):
 - ``rgb(r, g, b)``, ``rgba(r, g, b, a)`` and the space form ``rgb(r g b / a)``, components as
   numbers 0-255 or percentages, alpha as a number in [0, 1] or a percentage. Percentages keep
   every digit (``float(p) / 100``): :func:`vecsketch.svg.save_svg` writes colours that way so
-  that they read back bit-exactly. Out-of-range components are clamped, as CSS says.
+  that they read back bit-exactly in float32 (to 1 ulp in float64). Out-of-range components are clamped, as CSS says.
 
 The result has 3 components (RGB) unless the text gives an alpha, then 4 (straight RGBA).
 """

@@ -29,6 +29,11 @@ from vecsketch.atomic import atomic_target
 from vecsketch.imaging import luma, pixel_centres
 from vecsketch.video import Clip
 
+__all__ = [
+    "METHODS", "CACHE_ENV", "FlowField", "compute_flow", "compute_pair_flows", "consistency_mask",
+    "sample_bilinear", "default_cache_dir",
+]  # fmt: skip
+
 METHODS = ("dis", "farneback")
 CACHE_ENV = "VECSKETCH_CACHE"
 _CACHE_VERSION = "flow-v1"

@@ -165,6 +165,10 @@ def gradient_magnitude(grey: torch.Tensor, *, eps: float = 1e-12) -> torch.Tenso
     Returns:
         (B, 1, H, W), in grey-levels per pixel (a 0 -> 1 step gives 0.5 on both sides).
     """
+    require_tensor("grey", grey)
+    require_float("grey", grey)
+    if grey.dim() != 4 or grey.shape[1] != 1:
+        raise ValueError(f"grey must have shape (B, 1, H, W), got {tuple(grey.shape)}")
     p = F.pad(grey, (1, 1, 1, 1), mode="replicate")
     gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
     gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])

@@ -4,7 +4,9 @@
 model (``stroke-width`` = our width, round caps and joins, ``fill="none"``), so any SVG renderer
 draws what :func:`vecsketch.render_strokes` draws (up to the anti-aliasing filter). Numbers are
 written with enough digits to read back bit-exactly in the tensors' precision, colours as
-percentages with the same precision, so ``load_svg(save_svg(...))`` is lossless. This module owns
+percentages with the same precision, so ``load_svg(save_svg(...))`` gives back the same
+points, widths and float32 colours bit for bit (float64 colours to 1 ulp: the percentage's
+division by 100 rounds once). This module owns
 that spelling (:func:`format_number`, :func:`path_data`, :func:`rgb_percent`); the video writers
 in :mod:`vecsketch.export` use it.
 

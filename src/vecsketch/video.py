@@ -29,6 +29,11 @@ import torch
 from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
 from vecsketch.atomic import atomic_target
 
+__all__ = [
+    "IMAGE_EXTENSIONS", "DEFAULT_FPS", "MAX_IMAGE_PIXELS", "Clip", "ClipReader", "load_clip",
+    "mask_square", "crop_pad", "to_uint8", "write_video", "write_image", "read_image",
+]  # fmt: skip
+
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 DEFAULT_FPS = 24.0
 #: Largest picture read (frame, mask, background, video frame), in pixels (width x height), as

@@ -12,7 +12,7 @@ import torch
 
 from vecsketch._checks import describe, require_float, require_tensor
 from vecsketch.export.fills import Fills, get_fills, require_video, with_fills
-from vecsketch.export.render import render
+from vecsketch.export.render import frame_indices, render
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip
 
@@ -136,9 +136,9 @@ def contact_sheet(
         k = min(frames, T)
         idx = sorted({round(i * (T - 1) / max(k - 1, 1)) for i in range(k)})
     else:
-        idx = [int(i) for i in frames]
-        if not idx or any(not 0 <= i < T for i in idx):
-            raise ValueError(f"frames must be indices in [0, {T}), got {list(frames)}")
+        if not frames:
+            raise ValueError("frames must name at least one frame, got an empty list")
+        idx = frame_indices(video, frames)  # as render takes them: -1 is the last frame
     if isinstance(gap, bool) or not isinstance(gap, int) or gap < 0:
         raise ValueError(f"gap must be an int >= 0, got {gap!r}")
     sketch = render(video, idx)

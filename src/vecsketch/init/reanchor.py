@@ -14,9 +14,10 @@ With ``T`` frames, contour maps ``C_t``, their distance fields ``D_t`` and the s
 - the *usefulness* of stroke n is ``u_n = median_t mean_j D_t(c_n^t(s_j))`` (pixels from the
   nearest contour, J samples along the stroke);
 - strokes with ``u_n > threshold`` are candidates, the worst ``max_fraction`` of N at most;
-- each is re-seeded at a contour pixel of the frame with the most uncovered contour (contour
-  pixels farther than ``radius`` from ink), chosen by the caller's generator, as a straight
-  stroke along the contour's tangent.
+- each is re-seeded at an uncovered contour pixel (contour pixels farther than ``radius`` from
+  ink): a frame drawn with probability proportional to its uncovered contour pixels, then one
+  of them uniformly, both from the caller's generator; a straight stroke along the contour's
+  tangent there (the neighbourhood it will draw is then taken off the uncovered set).
 """
 
 from __future__ import annotations

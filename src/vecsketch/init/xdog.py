@@ -59,10 +59,12 @@ def otsu_threshold(values: torch.Tensor, bins: int = 256) -> torch.Tensor:
         centres = a + (torch.arange(bins, dtype=values.dtype, device=values.device) + 0.5) * (
             (b - a) / bins
         )
+        # class 0 = bins <= i, class 1 = bins > i: weights and means from either end
         w0 = torch.cumsum(hist, 0)
-        w1 = torch.cumsum(hist.flip(0), 0).flip(0)
+        w1_rev = torch.cumsum(hist.flip(0), 0)
+        w1 = w1_rev.flip(0)
         m0 = torch.cumsum(hist * centres, 0) / w0.clamp(min=1e-12)
-        m1 = (torch.cumsum((hist * centres).flip(0), 0) / w1.clamp(min=1e-12)).flip(0)
+        m1 = (torch.cumsum((hist * centres).flip(0), 0) / w1_rev.clamp(min=1e-12)).flip(0)
         var = w0[:-1] * w1[1:] * (m0[:-1] - m1[1:]) ** 2
         out.append(centres[int(torch.argmax(var))])
     return torch.stack(out)

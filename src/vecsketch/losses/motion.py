@@ -47,7 +47,8 @@ __all__ = ["MotionConsistencyLoss"]
 
 
 class MotionConsistencyLoss(SketchLoss):
-    """L1 distance of each control point to where the motion carries it from the neighbour frame.
+    """Charbonnier distance (L1 with a smooth core of ``epsilon`` px) of each control point to
+    where the motion carries it from the neighbour frame.
 
     Call with ``points`` (T, N, 4, 2) float, pixels. Returns a scalar; zero exactly when every
     control point of frame t + 1 is where the motion carries its twin of frame t (and back), at

@@ -93,7 +93,7 @@ def canny_edges(
     x = check_frames("frames", x)
     low, high = _check_canny(canny)
     dilate = require_dilate("dilate", dilate)
-    if not (isinstance(blur, int | float) and blur >= 0):
+    if isinstance(blur, bool) or not (isinstance(blur, int | float) and blur >= 0):
         raise ValueError(f"blur must be a Gaussian sigma >= 0 pixels, got {blur!r}")
     masks = clip_masks if masks is None else masks
     grey = (1.0 - ink(x.detach())).to("cpu", torch.float64)  # OpenCV needs host memory
