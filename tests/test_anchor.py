@@ -61,3 +61,9 @@ def test_anchored_frames_start_from_and_stay_at_the_anchor(clip):
         VideoSketcher(cfg.replace(frame_wise=True)).fit(clip, anchor=anchor)
     with pytest.raises(TypeError, match="StrokeAnchor"):
         VideoSketcher(cfg).fit(clip, atlas=AffineAtlas(clip), anchor=(0, first.points))
+    # strokes the width rule cannot scale (every one a dot at one place): the error names the
+    # anchor (it named only the width rule's points)
+    dots = torch.full_like(first.points[:1], 20.0)
+    with pytest.raises(ValueError, match=r"anchor.points give strokes the width rule"):
+        VideoSketcher(cfg.replace(track_init=False)).fit(
+            clip, atlas=AffineAtlas(clip), anchor=StrokeAnchor(torch.tensor([0]), dots))

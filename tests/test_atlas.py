@@ -95,6 +95,15 @@ def test_positional_encoding_shape_and_values():
     assert y.shape == (5, 3 * 9) and pe.out_dim == 27
     assert torch.allclose(y[:, :3], x)
     assert torch.allclose(y[:, 3 + 2 * 3 : 3 + 3 * 3], torch.sin(4 * math.pi * x), atol=1e-6)
+    assert PositionalEncoding(3, 0)(x) is x and PositionalEncoding(3, 0).out_dim == 3
+    no_input = PositionalEncoding(3, 2, include_input=False)
+    assert no_input(x).shape == (5, no_input.out_dim) == (5, 12)
+    # what encodes nothing, or is not a count, is refused (it returned its input as "0 columns")
+    for args, kw, word in [((3, 0), {"include_input": False}, "encodes nothing"),
+                           ((3, -1), {}, "num_frequencies"), ((0, 2), {}, "in_dim"),
+                           ((3, 2.5), {}, "num_frequencies")]:  # fmt: skip
+        with pytest.raises(ValueError, match=word):
+            PositionalEncoding(*args, **kw)
 
 
 def test_rigidity_loss_is_zero_for_rotations_and_grows_with_stretch():

@@ -188,6 +188,10 @@ def test_bad_input():
         compute_flow(torch.zeros(1, 3, 8, 8), cache=False)
     with pytest.raises(ValueError, match="method"):
         compute_flow(torch.zeros(2, 3, 8, 8), method="raft", cache=False)
+    from vecsketch.flow import compute_pair_flows
+
+    with pytest.raises(ValueError, match="method must be one of"):  # it ran Farneback instead
+        compute_pair_flows(np.zeros((2, 8, 8), np.uint8), "raft")
     with pytest.raises(TypeError, match="float32 or float64"):
         compute_flow(torch.zeros(2, 3, 8, 8, dtype=torch.uint8), cache=False)
     with pytest.raises(ValueError, match="shape"):

@@ -93,7 +93,11 @@ def _pair_flow(a: np.ndarray, b: np.ndarray, method: str) -> np.ndarray:
 
 
 def compute_pair_flows(gray: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
-    """Raw flows for consecutive grey frames (T, H, W) uint8: forward, backward (T-1, H, W, 2)."""
+    """Raw flows for consecutive grey frames (T, H, W) uint8: forward, backward (T-1, H, W, 2).
+
+    ``method`` is one of :data:`METHODS`; anything else is a ``ValueError``."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     fwd = np.stack([_pair_flow(gray[t], gray[t + 1], method) for t in range(len(gray) - 1)])
     bwd = np.stack([_pair_flow(gray[t + 1], gray[t], method) for t in range(len(gray) - 1)])
     return fwd.astype(np.float32), bwd.astype(np.float32)

@@ -139,7 +139,8 @@ def gaussian_blur(images: torch.Tensor, sigma: float, *, truncate: float = 4.0) 
     Returns:
         (B, C, H, W), same dtype and device. Equals
         ``scipy.ndimage.gaussian_filter(x, (0, 0, sigma, sigma), mode="nearest",
-        truncate=truncate)``; a constant image stays constant.
+        truncate=truncate)``; a constant image stays constant (to rounding: the kernel sums
+        to 1 within an ulp or so).
     """
     require_tensor("images", images)
     require_float("images", images)

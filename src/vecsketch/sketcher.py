@@ -533,9 +533,16 @@ class VideoSketcher:
                                 progress=c.progress and self.rank == 0)  # fmt: skip
             source = (src, src_frames)
         if c.width_rule and not c.frame_wise and points.shape[0] > 1:
-            widths = stroke_widths(
-                points, c.width, gamma=c.gamma, method=c.width_method, generator=generator
-            )
+            try:
+                widths = stroke_widths(
+                    points, c.width, gamma=c.gamma, method=c.width_method, generator=generator
+                )
+            except ValueError as exc:
+                if anchor is None:
+                    raise
+                # the points came from the anchor: say so, not only what the width rule saw
+                raise ValueError(f"anchor.points give strokes the width rule cannot scale: {exc} "
+                                 "(give the anchor distinct strokes, or width_rule=False)") from None  # fmt: skip
         else:
             widths = torch.full(
                 points.shape[:2], float(c.width), dtype=points.dtype, device=points.device

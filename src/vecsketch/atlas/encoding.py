@@ -12,6 +12,7 @@ which the sketch losses need.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -28,6 +29,12 @@ class PositionalEncoding(nn.Module):
 
     def __init__(self, in_dim: int, num_frequencies: int, include_input: bool = True) -> None:
         super().__init__()
+        for name, v, low in (("in_dim", in_dim, 1), ("num_frequencies", num_frequencies, 0)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+        if num_frequencies == 0 and not include_input:
+            raise ValueError("num_frequencies=0 with include_input=False encodes nothing "
+                             "(out_dim would be 0)")  # fmt: skip
         self.in_dim = int(in_dim)
         self.num_frequencies = int(num_frequencies)
         self.include_input = bool(include_input)

@@ -206,7 +206,8 @@ def stroke_jitter(
         dilate(mask_t) and the motion is known there (inside the frame; for flow, at a
         forward-backward consistent pixel, extended outwards from the mask).
 
-    A perfect sketch (points moved by the true motion) scores 0 exactly with affine motion; a
+    A perfect sketch (points moved by the true motion) scores 0 with affine motion (to the points'
+    rounding: about 1e-15 px in float64, 1e-6 px in float32); a
     static sketch on a moving object scores the object's motion.
     """
     require_float("points", require_tensor("points", points))
