@@ -1,5 +1,6 @@
 """Every script in ``examples/`` runs as its docstring says (small budgets) and writes its
-outputs: the runnable examples the docs point to stay runnable."""
+outputs: the runnable examples the docs point to stay runnable (slow suite; the default suite
+checks that every script has its small run listed)."""
 
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ def test_every_example_has_a_small_run():
     assert sorted(p.name for p in EXAMPLES.glob("*.py")) == sorted(SMALL)
 
 
+@pytest.mark.slow  # about 1.5 minutes for all of them: in CI's slow suite
 @pytest.mark.parametrize("name", sorted(SMALL))
 def test_example_runs(name, tmp_path):
     script = EXAMPLES / name
