@@ -122,8 +122,10 @@ class CountingLoss(SketchLoss):
 def test_custom_and_replaced_losses(clip):
     extra = CountingLoss()
     sem = CountingLoss()
-    sk = VideoSketcher(small(), semantic=sem, extra_losses={"mine": (extra, 1.0)})
-    video = sk.fit(clip, atlas=AffineAtlas(clip))
+    # a semantic loss without a tuned weight gets the CLIP one, and is told so
+    with pytest.warns(UserWarning, match="CountingLoss has no default_weight"):
+        sk = VideoSketcher(small(), semantic=sem, extra_losses={"mine": (extra, 1.0)})
+        video = sk.fit(clip, atlas=AffineAtlas(clip))
     assert extra.calls == 8 and sem.calls == 8
     assert "mine" in video.meta["history"][0]
 
