@@ -15,6 +15,7 @@ import pytest
 import torch
 from PIL import Image
 
+from spawned import run_spawned
 from vecsketch import SketchConfig, SketchVideo, export
 from vecsketch import cli as cli_module
 from vecsketch.atlas import AtlasConfig, LayeredAtlas
@@ -425,12 +426,7 @@ def test_processes_probing_one_out_at_once_do_not_collide(tmp_path):
     out = tmp_path / "o"
     out.mkdir()
     start, errors = ctx.Barrier(2), ctx.Queue()
-    procs = [ctx.Process(target=_probe_many, args=(str(out), 300, start, errors)) for _ in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(120)
-    assert [p.exitcode for p in procs] == [0, 0]
+    run_spawned(_probe_many, [(str(out), 300, start, errors)] * 2, timeout=120, context=ctx)
     assert errors.empty(), errors.get()
     assert list(out.iterdir()) == []
 

@@ -8,9 +8,9 @@ import os
 import pytest
 import torch
 import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from affine_atlas import AffineAtlas
+from spawned import run_spawned
 from vecsketch import SketchConfig, VideoSketcher
 from vecsketch.data import synthetic_clip
 
@@ -60,19 +60,8 @@ def _worker(rank: int, world: int, store: str, out: str, ckdir: str | None, stop
 def _spawn(tmp_path, name, stop_at=None, ckdir=None):
     store = tmp_path / f"{name}.store"
     out = tmp_path / name
-    ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_worker, args=(r, 2, str(store), str(out),
-                                                None if ckdir is None else str(ckdir), stop_at))
-             for r in range(2)]  # fmt: skip
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(timeout=240)
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-            pytest.fail("a distributed worker hung")
-        assert p.exitcode == 0, f"worker exited with {p.exitcode}"
+    ck = None if ckdir is None else str(ckdir)
+    run_spawned(_worker, [(r, 2, str(store), str(out), ck, stop_at) for r in range(2)])
     if stop_at is not None:
         return None
     return [torch.load(f"{out}.{r}", weights_only=True) for r in range(2)]

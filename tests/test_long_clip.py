@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from affine_atlas import AffineAtlas
+from spawned import run_spawned
 from vecsketch import SketchConfig, SketchVideo, VideoSketcher
 from vecsketch.data import synthetic_clip
 from vecsketch.long_clip import (
@@ -320,20 +321,8 @@ def _dist_worker(rank: int, store: str, out: str, ckdir: str) -> None:
 
 
 def test_two_processes_sketch_the_chunks_as_one(tmp_path):
-    import torch.multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
     args = (str(tmp_path / "store"), str(tmp_path / "run"), str(tmp_path / "ck"))
-    procs = [ctx.Process(target=_dist_worker, args=(r, *args)) for r in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(timeout=240)
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-            pytest.fail("a distributed worker hung")
-        assert p.exitcode == 0, f"worker exited with {p.exitcode}"
+    run_spawned(_dist_worker, [(r, *args) for r in range(2)])
     two = [torch.load(f"{tmp_path / 'run'}.{r}", weights_only=True)["points"] for r in range(2)]
     clip = _dist_clip()
     one = sketch_long_clip(clip, _dist_config(), chunk_frames=6, overlap=2, atlas=AffineAtlas,
