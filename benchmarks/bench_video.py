@@ -118,9 +118,40 @@ def contact_sheet(clip, videos, path: Path) -> None:
     write_image(path, sheet)
 
 
+def trained_atlas(name: str, clip, cfg, cache: str | None, quick: bool, timings: dict):
+    """The clip's atlas at ``cfg``'s budget, trained here or read from the ``cache`` folder
+    (``timings`` gets atlas_s, atlas_peak_mb and atlas_psnr; from the cache, the training's)."""
+    from vecsketch.atlas import AtlasConfig, LayeredAtlas, fit_atlas
+
+    cached = None
+    if cache and cfg.atlas_seconds is None:  # a step budget: the same atlas every time
+        cached = Path(cache) / (
+            f"{name}{'_quick' if quick else ''}_{cfg.atlas_preset}_{cfg.atlas_steps}"
+            f"_seed{cfg.seed}.pt"
+        )
+    if cached is not None and cached.is_file():
+        atlas = LayeredAtlas.load(cached)
+        meta = json.loads(cached.with_suffix(".json").read_text())
+        timings["atlas_s"] = meta["atlas_s"]
+        timings["atlas_peak_mb"] = meta.get("atlas_peak_mb", float("nan"))  # when it was measured
+        print(f"  atlas from {cached} (trained in {meta['atlas_s']:.0f} s)", flush=True)
+    else:
+        with PeakRSS() as mem:
+            t = time.perf_counter()
+            atlas = fit_atlas(clip, AtlasConfig.from_preset(cfg.atlas_preset, seed=cfg.seed),
+                              steps=cfg.atlas_steps, max_seconds=cfg.atlas_seconds, progress=False)  # fmt: skip
+            timings["atlas_s"] = time.perf_counter() - t
+        timings["atlas_peak_mb"] = mem.mb
+        if cached is not None:
+            atlas.save(cached)
+            cached.with_suffix(".json").write_text(json.dumps(
+                {"atlas_s": timings["atlas_s"], "atlas_peak_mb": timings["atlas_peak_mb"]}))  # fmt: skip
+    timings["atlas_psnr"] = float(atlas.psnr(clip).mean())
+    return atlas
+
+
 def run_clip(name: str, args) -> dict:
     from vecsketch import SketchConfig, VideoSketcher
-    from vecsketch.atlas import AtlasConfig, fit_atlas
     from vecsketch.flow import compute_flow
     from vecsketch.metrics import (
         canny_sketch,
@@ -139,13 +170,7 @@ def run_clip(name: str, args) -> dict:
     if clip.foreground_affine is None:  # real clips: re-measure jitter against another flow
         independent = motion_from_flow(compute_flow(clip, method="farneback"), clip.masks)
     rows, videos, timings = [], [], {}
-    with PeakRSS() as mem:
-        t = time.perf_counter()
-        atlas = fit_atlas(clip, AtlasConfig.from_preset(cfg.atlas_preset, seed=cfg.seed),
-                          steps=cfg.atlas_steps, max_seconds=cfg.atlas_seconds, progress=False)  # fmt: skip
-        timings["atlas_s"] = time.perf_counter() - t
-    timings["atlas_psnr"] = float(atlas.psnr(clip).mean())
-    timings["atlas_peak_mb"] = mem.mb
+    atlas = trained_atlas(name, clip, cfg, args.atlas_cache, args.quick, timings)
     paper = SketchConfig.paper(**{k: getattr(cfg, k) for k in ("num_strokes", "steps", "progress")})
     methods = [("ours", cfg), ("frame-wise", cfg.replace(frame_wise=True))]
     if not args.no_paper:
@@ -263,6 +288,8 @@ def main() -> None:
     ap.add_argument("--step-cost-only", action="store_true")
     ap.add_argument("--no-step-cost", action="store_true")
     ap.add_argument("--sheets", help="folder for the contact sheets (input | ours | frame-wise)")
+    ap.add_argument("--atlas-cache", help="folder of trained atlases: reused when there (with the "
+                    "time they took to train, which the 20-minute target counts), saved when not")
     ap.add_argument("--save", help="folder to save the sketch videos in")
     ap.add_argument("--json", help="write the results as JSON")
     args = ap.parse_args()

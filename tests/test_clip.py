@@ -821,3 +821,29 @@ def test_env_var_and_cache_are_searched(fake_home, tmp_path, monkeypatch):
     assert resolve_weights_path(name="ViT-B/32") == cache / "ViT-B-32.pt"
     with pytest.raises(ValueError, match="name must be one of"):
         resolve_weights_path(name="RN50x4")
+
+
+@pytest.mark.parametrize("kind", ["resnet", "vit"])
+def test_heads_the_weights_do_not_store_can_be_given(kind, tmp_path):
+    # A tower trained with other heads than the published 64 channels per head has the same
+    # tensors: loaded by the published rule it computes something else, with heads= it is exact.
+    cfg = dict(TINY_RESNET if kind == "resnet" else TINY_VIT)
+    cfg["heads"] = cfg["heads"] * 2
+    torch.manual_seed(0)
+    tower = (ModifiedResNet if kind == "resnet" else VisionTransformer)(**cfg).eval()
+    path = tmp_path / "custom.pt"
+    torch.save(tower.state_dict(), path)
+    x = images_for(tower)
+    published = load_visual(path)
+    assert published.config["heads"] == cfg["heads"] // 2
+    assert not torch.allclose(published(x), tower(x), atol=1e-4)
+    given = load_visual(path, heads=cfg["heads"])
+    assert given.config == tower.config
+    torch.testing.assert_close(given(x), tower(x), rtol=0, atol=0)
+    same = visual_from_state_dict(tower.state_dict(), heads=cfg["heads"])
+    torch.testing.assert_close(same(x), tower(x), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="heads=3 does not divide the attention width"):
+        load_visual(path, heads=3)
+    for bad in (0, -2, 2.0, True):
+        with pytest.raises(ValueError, match="heads must be a positive int or None"):
+            visual_from_state_dict(tower.state_dict(), heads=bad)

@@ -94,10 +94,14 @@ class SketchConfig:
     Loss weights (0 switches a term off; it then costs nothing):
         w_semantic: the semantic term; None: the loss's own tuned weight (200 for CLIP, the
             paper's; :attr:`EdgeStructureLoss.default_weight` for the weights-free fallback).
-        w_consistency: atlas consistency (paper: 3; default 1: beside the flow-chain term the
-            atlas term's smooth correspondence costs fidelity on articulated motion).
+        w_consistency: atlas consistency (paper: 3; default 0.3).
         w_motion: flow-chain consistency between neighbouring frames
-            (:class:`~vecsketch.losses.MotionConsistencyLoss`), per pixel of disagreement.
+            (:class:`~vecsketch.losses.MotionConsistencyLoss`), per pixel of disagreement
+            (default 0.015). The two temporal weights trade fidelity for coherence only up to a
+            point: on dog, horsejump-high and dance-twirl, scaling both from these defaults up
+            by 3.3x (the previous 1 / 0.05) lowered the flicker by 4-6 % and raised the chamfer
+            by 11-44 %; scaled down further, the flicker rises steeply
+            (``benchmarks/bench_tradeoff.py``, docs/benchmarks.md).
         w_region: ink off the object (:class:`~vecsketch.losses.ObjectRegionLoss`), per pixel
             beyond ``region_margin``; uses the masks, else the atlas alpha.
         region_margin: pixels past the object's silhouette that are free.
@@ -131,8 +135,8 @@ class SketchConfig:
     gamma: float = 3.0
     width_method: str = "paper"
     w_semantic: float | None = None
-    w_consistency: float = 1.0
-    w_motion: float = 0.05
+    w_consistency: float = 0.3
+    w_motion: float = 0.015
     w_region: float = 0.05
     region_margin: float = 2.0
     w_shape: float = 0.05

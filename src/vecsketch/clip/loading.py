@@ -232,9 +232,18 @@ def _block_count(sd: Mapping[str, torch.Tensor], prefix: str, source: str) -> in
 
 
 def _infer_architecture(
-    sd: Mapping[str, torch.Tensor], source: str, activation: str
+    sd: Mapping[str, torch.Tensor], source: str, activation: str, heads: int | None = None
 ) -> tuple[type[VisualTower], dict[str, Any]]:
-    """Tower class and constructor arguments from key names and shapes (as CLIP's own loader)."""
+    """Tower class and constructor arguments from key names and shapes (as CLIP's own loader);
+    ``heads`` overrides the published head count, which the weights do not store."""
+
+    def head_count(dim: int, published: int) -> int:
+        if heads is None:
+            return published
+        if dim % heads:
+            raise ValueError(f"heads={heads} does not divide the attention width {dim} of {source}")
+        return heads
+
     try:
         if "attnpool.positional_embedding" in sd:
             layers = tuple(_block_count(sd, f"layer{i}.", source) for i in range(1, 5))
@@ -250,24 +259,25 @@ def _infer_architecture(
             return ModifiedResNet, dict(
                 layers=layers,
                 output_dim=sd["attnpool.c_proj.weight"].shape[0],
-                heads=width * 32 // 64,
+                heads=head_count(width * 32, width * 32 // 64),
                 input_resolution=grid * 32,
                 width=width,
             )
         if "proj" in sd and "class_embedding" in sd and "conv1.weight" in sd:
             width, _, patch, _ = sd["conv1.weight"].shape
             grid = _square_grid(sd["positional_embedding"].shape[0], "positional_embedding", source)
-            if width % 64:
+            if width % 64 and heads is None:
                 raise ValueError(
                     f"{source}: ViT width {width} is not a multiple of 64, so the number of "
-                    "attention heads (width // 64 in every CLIP ViT) cannot be inferred"
+                    "attention heads (width // 64 in every CLIP ViT) cannot be inferred; "
+                    "give heads="
                 )
             return VisionTransformer, dict(
                 input_resolution=grid * patch,
                 patch_size=patch,
                 width=width,
                 layers=_block_count(sd, "transformer.resblocks.", source),
-                heads=width // 64,
+                heads=head_count(width, width // 64),
                 output_dim=sd["proj"].shape[1],
                 activation=activation,
             )
@@ -289,6 +299,7 @@ def visual_from_state_dict(
     dtype: torch.dtype = torch.float32,
     activation: str = "quick_gelu",
     source: str = "state_dict",
+    heads: int | None = None,
 ) -> VisualTower:
     """Build the tower a state dict describes and load it (strictly).
 
@@ -300,6 +311,10 @@ def visual_from_state_dict(
         activation: ViT MLP activation (``"quick_gelu"`` for OpenAI weights, ``"gelu"`` for
             open_clip models trained without QuickGELU); ignored for ResNets.
         source: how to name the weights in error messages.
+        heads: attention heads of the tower's attention (the ResNet's attention pool, the ViT's
+            blocks). The weights do not store it; None takes the published rule (64 channels
+            per head, as every OpenAI and open_clip tower): give it for a tower trained with
+            another count, whose outputs would otherwise differ without any error.
 
     Returns:
         The tower in eval mode with frozen weights.
@@ -321,8 +336,10 @@ def visual_from_state_dict(
         device = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ValueError(f"device must name a torch device, got {device!r}") from exc
+    if heads is not None and (isinstance(heads, bool) or not isinstance(heads, int) or heads < 1):
+        raise ValueError(f"heads must be a positive int or None, got {heads!r}")
     sd = _visual_tensors(state_dict, source)
-    cls, config = _infer_architecture(sd, source, activation)
+    cls, config = _infer_architecture(sd, source, activation, heads)
     # Build on the meta device: no time spent on a random init that is overwritten anyway.
     with torch.device("meta"):
         tower = cls(**config)
@@ -380,6 +397,7 @@ def load_visual(
     device: str | torch.device = "cpu",
     dtype: torch.dtype = torch.float32,
     activation: str = "quick_gelu",
+    heads: int | None = None,
 ) -> VisualTower:
     """Load a CLIP visual tower from a weights file, inferring its architecture.
 
@@ -392,6 +410,8 @@ def load_visual(
         device: where the tower lives.
         dtype: floating dtype of the tower; fp16 archives are converted (default float32).
         activation: ViT MLP activation, see :func:`visual_from_state_dict`.
+        heads: attention heads, for towers trained with another count than the published
+            64 channels per head (see :func:`visual_from_state_dict`).
 
     Returns:
         The tower (:class:`ModifiedResNet` or :class:`VisionTransformer`) in eval mode with
@@ -415,6 +435,7 @@ def load_visual(
         dtype=dtype,
         activation=activation,
         source=str(file),
+        heads=heads,
     )
     if name is not None and tower.name != name:
         raise ValueError(f"{file} holds a {tower.name} tower, but name={name!r} was requested")
