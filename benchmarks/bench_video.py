@@ -129,7 +129,8 @@ def trained_atlas(name: str, clip, cfg, cache: str | None, quick: bool, timings:
             f"{name}{'_quick' if quick else ''}_{cfg.atlas_preset}_{cfg.atlas_steps}"
             f"_seed{cfg.seed}.pt"
         )
-    if cached is not None and cached.is_file():
+    # the JSON is written after the atlas: a run killed between the two trains it again
+    if cached is not None and cached.is_file() and cached.with_suffix(".json").is_file():
         atlas = LayeredAtlas.load(cached)
         meta = json.loads(cached.with_suffix(".json").read_text())
         timings["atlas_s"] = meta["atlas_s"]
@@ -143,8 +144,11 @@ def trained_atlas(name: str, clip, cfg, cache: str | None, quick: bool, timings:
             timings["atlas_s"] = time.perf_counter() - t
         timings["atlas_peak_mb"] = mem.mb
         if cached is not None:
+            from vecsketch.atomic import write_text_atomic
+
+            cached.parent.mkdir(parents=True, exist_ok=True)
             atlas.save(cached)
-            cached.with_suffix(".json").write_text(json.dumps(
+            write_text_atomic(cached.with_suffix(".json"), json.dumps(
                 {"atlas_s": timings["atlas_s"], "atlas_peak_mb": timings["atlas_peak_mb"]}))  # fmt: skip
     timings["atlas_psnr"] = float(atlas.psnr(clip).mean())
     return atlas
