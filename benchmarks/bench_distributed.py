@@ -33,6 +33,8 @@ import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 import torch.multiprocessing as mp  # noqa: E402
 
+from vecsketch.distributed import init_process_group  # noqa: E402
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -51,8 +53,8 @@ def _worker(rank: int, world: int, port: int, args: dict, out: str) -> None:
     warnings.filterwarnings("ignore", message="no CLIP weights")
     torch.set_num_threads(args["threads"])
     if world > 1:
-        dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
-                                world_size=world)  # fmt: skip
+        init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
+                           world_size=world)  # fmt: skip
     try:
         clip = synthetic_clip(frames=args["frames"], size=args["size"])
         atlas = LayeredAtlas(AtlasConfig.default(), args["size"], args["size"], args["frames"]).eval()

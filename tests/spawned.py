@@ -31,3 +31,33 @@ def run_spawned(target: Callable[..., Any], args_per_process: Sequence[Sequence[
         pytest.fail(f"spawned worker(s) {hung} hung for more than {timeout} s")
     codes = [p.exitcode for p in procs]
     assert codes == [0] * len(procs), f"workers exited with {codes}"
+
+
+def gloo_threads() -> list[str]:
+    """The names of this process's threads that belong to a gloo process group (its work loops
+    and its socket loop): none are left once every group is destroyed *and freed*. Linux names
+    threads in /proc; elsewhere this cannot tell and returns []."""
+    import os
+
+    tasks = "/proc/self/task"
+    if not os.path.isdir(tasks):
+        return []
+    names = []
+    for tid in os.listdir(tasks):
+        try:
+            with open(f"{tasks}/{tid}/comm") as f:
+                names.append(f.read().strip())
+        except OSError:  # the thread ended meanwhile
+            continue
+    return sorted(n for n in names if "gloo" in n)
+
+
+def end_process_group() -> None:
+    """Destroy the default group and check that it is gone: a group still referenced after
+    destroy_process_group keeps its gloo threads into the interpreter's shutdown, which can
+    abort the process (see vecsketch.distributed.init_process_group)."""
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+    left = gloo_threads()
+    assert not left, f"gloo threads still running after destroy_process_group: {left}"

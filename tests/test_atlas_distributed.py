@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from spawned import end_process_group
 from vecsketch.atlas import AtlasConfig, fit_atlas
 from vecsketch.atlas import losses as L
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
@@ -21,6 +22,7 @@ from vecsketch.data import synthetic_clip
 from vecsketch.distributed import (
     all_reduce_gradients,
     broadcast_tensors,
+    init_process_group,
     rank_world,
     resolve_process_group,
 )
@@ -68,11 +70,8 @@ def _expect(exc_type, fn) -> str:
 
 def _worker(rank: int, init_file: str, out_dir: str) -> None:
     """One of the WORLD processes: every job of the module, results in out_dir."""
-    import torch.distributed as dist
-
     torch.set_num_threads(1)
-    out = Path(out_dir)
-    dist.init_process_group(
+    init_process_group(
         "gloo",
         init_method=f"file://{init_file}",
         rank=rank,
@@ -80,63 +79,67 @@ def _worker(rank: int, init_file: str, out_dir: str) -> None:
         timeout=timedelta(seconds=60),
     )
     try:
-        # float32, the default group found by "auto"
-        _save(out, "f32", rank, _fit(STEPS).state_dict())
-        # float64 in an explicitly created group (the same two ranks)
-        pair = dist.new_group([0, 1])
-        atlas = _fit(STEPS, cfg=TINY64, dtype=torch.float64, process_group=pair)
-        _save(out, "f64", rank, atlas.state_dict())
-        # 10 steps with checkpoints, then a restart resuming to 20
-        ck = out / "ck_a"
-        _fit(10, checkpoint_dir=ck)
-        resumed = _fit(STEPS, checkpoint_dir=ck, resume=True)
-        _save(out, "resumed", rank, resumed.state_dict())
-        # a stop requested on rank 1 alone stops both ranks after the same step
-        seen = []
-
-        def stop_on_rank1(step, logs, atlas):
-            seen.append(step)
-            if rank == 1 and step == 7:
-                raise KeyboardInterrupt
-
-        ck_b = out / "ck_b"
-        msg = _expect(
-            KeyboardInterrupt, lambda: _fit(STEPS, checkpoint_dir=ck_b, callback=stop_on_rank1)
-        )
-        step_saved = load_checkpoint(ck_b / "atlas_train.pt")["step"]  # as every rank reads it
-        _save(out, "stopped", rank, {"steps": seen, "raised": msg, "saved": step_saved})
-        _save(out, "stop_resumed", rank, _fit(STEPS, checkpoint_dir=ck_b, resume=True).state_dict())
-        # a checkpoint of a one-process run (written by the test) is refused
-        msg = _expect(
-            ValueError, lambda: _fit(STEPS, checkpoint_dir=out / "ck_single", resume=True)
-        )
-        _save(out, "refused", rank, msg)
-
-        # a failing callback on rank 1: rank 1 raises it, rank 0 a RuntimeError, nobody hangs
-        def fail_on_rank1(step, logs, atlas):
-            if rank == 1 and step == 3:
-                raise ArithmeticError("callback failed")
-
-        msg = _expect(Exception, lambda: _fit(STEPS, callback=fail_on_rank1))
-        _save(out, "callback_failed", rank, msg)
-        # different settings on the two ranks are refused on both, before any training
-        cfg = dict(TINY, seed=rank)
-        _save(out, "mismatch", rank, _expect(ValueError, lambda: _fit(STEPS, cfg=cfg)))
-        # rank 1's clock runs a million times fast: rank 0's clock decides for both
-        import vecsketch.atlas.train as train_module
-
-        real_time = train_module.time
-        if rank == 1:
-            fast = types.SimpleNamespace(perf_counter=lambda: 1e6 * real_time.perf_counter())
-            train_module.time = fast
-        try:
-            atlas = _fit(6, max_seconds=3600.0)
-        finally:
-            train_module.time = real_time
-        _save(out, "clock", rank, atlas.state_dict())
-        _save(out, "clock_info", rank, [atlas.info["stopped_by"], atlas.info["steps"]])
+        _jobs(rank, Path(out_dir))  # its groups and atlases are freed when it returns
     finally:
-        dist.destroy_process_group()
+        end_process_group()
+
+
+def _jobs(rank: int, out: Path) -> None:
+    import torch.distributed as dist
+
+    # float32, the default group found by "auto"
+    _save(out, "f32", rank, _fit(STEPS).state_dict())
+    # float64 in an explicitly created group (the same two ranks)
+    pair = dist.new_group([0, 1])
+    atlas = _fit(STEPS, cfg=TINY64, dtype=torch.float64, process_group=pair)
+    _save(out, "f64", rank, atlas.state_dict())
+    # 10 steps with checkpoints, then a restart resuming to 20
+    ck = out / "ck_a"
+    _fit(10, checkpoint_dir=ck)
+    resumed = _fit(STEPS, checkpoint_dir=ck, resume=True)
+    _save(out, "resumed", rank, resumed.state_dict())
+    # a stop requested on rank 1 alone stops both ranks after the same step
+    seen = []
+
+    def stop_on_rank1(step, logs, atlas):
+        seen.append(step)
+        if rank == 1 and step == 7:
+            raise KeyboardInterrupt
+
+    ck_b = out / "ck_b"
+    msg = _expect(
+        KeyboardInterrupt, lambda: _fit(STEPS, checkpoint_dir=ck_b, callback=stop_on_rank1)
+    )
+    step_saved = load_checkpoint(ck_b / "atlas_train.pt")["step"]  # as every rank reads it
+    _save(out, "stopped", rank, {"steps": seen, "raised": msg, "saved": step_saved})
+    _save(out, "stop_resumed", rank, _fit(STEPS, checkpoint_dir=ck_b, resume=True).state_dict())
+    # a checkpoint of a one-process run (written by the test) is refused
+    msg = _expect(ValueError, lambda: _fit(STEPS, checkpoint_dir=out / "ck_single", resume=True))
+    _save(out, "refused", rank, msg)
+
+    # a failing callback on rank 1: rank 1 raises it, rank 0 a RuntimeError, nobody hangs
+    def fail_on_rank1(step, logs, atlas):
+        if rank == 1 and step == 3:
+            raise ArithmeticError("callback failed")
+
+    msg = _expect(Exception, lambda: _fit(STEPS, callback=fail_on_rank1))
+    _save(out, "callback_failed", rank, msg)
+    # different settings on the two ranks are refused on both, before any training
+    cfg = dict(TINY, seed=rank)
+    _save(out, "mismatch", rank, _expect(ValueError, lambda: _fit(STEPS, cfg=cfg)))
+    # rank 1's clock runs a million times fast: rank 0's clock decides for both
+    import vecsketch.atlas.train as train_module
+
+    real_time = train_module.time
+    if rank == 1:
+        fast = types.SimpleNamespace(perf_counter=lambda: 1e6 * real_time.perf_counter())
+        train_module.time = fast
+    try:
+        atlas = _fit(6, max_seconds=3600.0)
+    finally:
+        train_module.time = real_time
+    _save(out, "clock", rank, atlas.state_dict())
+    _save(out, "clock_info", rank, [atlas.info["stopped_by"], atlas.info["steps"]])
 
 
 @pytest.fixture(scope="module")

@@ -55,3 +55,29 @@ def test_torchrun_two_processes_equal_one(tmp_path):
     assert float(diff.max()) < 0.05 and float(diff.mean()) < 1e-3, float(diff.max())
     assert two.stdout.count("done in") == 1  # rank 0 alone speaks (and writes)
     assert (tmp_path / "two" / "sketch.svg").is_file()
+
+
+def _cli_worker(rank: int, port: int, frames: str, out: str, tmp: str) -> None:
+    env = _env(Path(tmp))
+    env.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
+               MASTER_PORT=str(port))  # fmt: skip
+    os.environ.update(env)
+    from spawned import gloo_threads
+
+    from vecsketch.cli import main
+
+    code = main(["sketch", frames, "--out", out, *ARGS])
+    assert code == 0, f"rank {rank}: vecsketch sketch returned {code}"
+    # main destroyed its group: nothing of it may be left to run into the interpreter's exit
+    left = gloo_threads()
+    assert not left, f"rank {rank}: gloo threads left after main returned: {left}"
+
+
+def test_the_cli_frees_its_process_group(tmp_path):
+    from spawned import run_spawned
+
+    frames = tmp_path / "frames"
+    export.write_png_frames(synthetic_clip(frames=6, size=32).frames, frames)
+    args = (_free_port(), str(frames), str(tmp_path / "out"), str(tmp_path))
+    run_spawned(_cli_worker, [(r, *args) for r in range(2)])
+    assert (tmp_path / "out" / "sketch.svg").is_file()

@@ -7,12 +7,12 @@ import os
 
 import pytest
 import torch
-import torch.distributed as dist
 
 from affine_atlas import AffineAtlas
-from spawned import run_spawned
+from spawned import end_process_group, run_spawned
 from vecsketch import SketchConfig, VideoSketcher
 from vecsketch.data import synthetic_clip
+from vecsketch.distributed import init_process_group
 
 pytestmark = pytest.mark.filterwarnings("ignore:no CLIP weights")
 
@@ -42,7 +42,7 @@ class _Stop:
 def _worker(rank: int, world: int, store: str, out: str, ckdir: str | None, stop_at) -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
+    init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
     try:
         clip = _clip()
         sk = VideoSketcher(_config())
@@ -54,7 +54,7 @@ def _worker(rank: int, world: int, store: str, out: str, ckdir: str | None, stop
         torch.save({"points": video.points, "rank": sk.rank, "world": sk.world_size,
                     "history": [h["total"] for h in video.meta["history"]]}, f"{out}.{rank}")  # fmt: skip
     finally:
-        dist.destroy_process_group()
+        end_process_group()
 
 
 def _spawn(tmp_path, name, stop_at=None, ckdir=None):

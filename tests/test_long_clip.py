@@ -298,13 +298,13 @@ def _dist_config():
 def _dist_worker(rank: int, store: str, out: str, ckdir: str) -> None:
     import os
 
-    import torch.distributed as dist
-
     import vecsketch.long_clip as long_clip
+    from spawned import end_process_group
+    from vecsketch.distributed import init_process_group
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
     try:
         if rank == 1:  # a second writer would race rank 0 for the same files
 
@@ -317,7 +317,7 @@ def _dist_worker(rank: int, store: str, out: str, ckdir: str) -> None:
                                  atlas=AffineAtlas, checkpoint_dir=ckdir, progress=False)  # fmt: skip
         torch.save({"points": video.points}, f"{out}.{rank}")
     finally:
-        dist.destroy_process_group()
+        end_process_group()
 
 
 def test_two_processes_sketch_the_chunks_as_one(tmp_path):

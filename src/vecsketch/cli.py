@@ -819,7 +819,10 @@ def _start_distributed(args) -> bool:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         args.device = f"cuda:{local}"
         torch.cuda.set_device(local)
-    dist.init_process_group("nccl" if cuda else "gloo", init_method="env://")
+    from vecsketch.distributed import init_process_group
+
+    # vecsketch's, not torch's: the group is then freed at destroy_process_group (see there)
+    init_process_group("nccl" if cuda else "gloo", init_method="env://")
     if dist.get_rank() != 0:  # one process speaks: the others' progress bars and lines go
         args.quiet = True
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - for the process's lifetime

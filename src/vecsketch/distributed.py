@@ -1,7 +1,8 @@
 """Process-group plumbing for data-parallel training over ``torch.distributed``.
 
-vecsketch never starts processes or initialises ``torch.distributed`` itself: the user (or
-``torchrun``) does, and the training functions take a ``process_group`` argument:
+vecsketch never starts processes: the user (or ``torchrun``) does, initialises
+``torch.distributed`` (best with :func:`init_process_group` here, a drop-in for torch's), and
+the training functions take a ``process_group`` argument:
 
 - ``"auto"`` (their default): the default group when ``torch.distributed`` is initialised with
   more than one process, else None;
@@ -24,6 +25,7 @@ import torch
 from vecsketch._checks import describe
 
 __all__ = [
+    "init_process_group",
     "resolve_process_group",
     "rank_world",
     "is_main_process",
@@ -46,6 +48,34 @@ def _dist():
 def _initialised() -> bool:
     dist = _dist()
     return dist.is_available() and dist.is_initialized()
+
+
+def init_process_group(*args: Any, **kwargs: Any) -> None:
+    """``torch.distributed.init_process_group(*args, **kwargs)``, after loading the parts of
+    torch that would otherwise keep the default group alive until the interpreter exits.
+
+    Same arguments, same effect; use it in place of torch's. Why: the first optimiser a
+    process builds imports ``torch._dynamo``, which imports ``torch.distributed.nn.functional``,
+    whose functions take ``group=group.WORLD`` as a default argument, evaluated at import. When
+    that import comes after the group exists, the group is kept by those defaults, and
+    ``torch.distributed.destroy_process_group()`` cannot free it: its gloo threads then live on
+    into the interpreter's shutdown, where a thread that still releases a tensor aborts the
+    process (``terminate called without an active exception``, exit code -6, a few runs in a
+    hundred with torch 2.13). Imported first, the defaults are None and the group is freed, its
+    threads joined, when it is destroyed.
+
+    Example::
+
+        from vecsketch.distributed import init_process_group
+        init_process_group("gloo", init_method="env://")   # under torchrun
+        ...
+        torch.distributed.destroy_process_group()
+    """
+    try:  # a torch built without dynamo has nothing to load
+        import torch._dynamo  # noqa: F401
+    except ImportError:  # pragma: no cover - depends on the torch build
+        pass
+    _dist().init_process_group(*args, **kwargs)
 
 
 def resolve_process_group(process_group: Any = "auto") -> Any:
