@@ -63,7 +63,6 @@ def _cli_worker(rank: int, port: int, frames: str, out: str, tmp: str) -> None:
                MASTER_PORT=str(port))  # fmt: skip
     os.environ.update(env)
     from spawned import gloo_threads
-
     from vecsketch.cli import main
 
     code = main(["sketch", frames, "--out", out, *ARGS])

@@ -7,8 +7,8 @@ import sys
 
 import pytest
 import torch
-from spawned import end_process_group, gloo_threads, run_spawned
 
+from spawned import end_process_group, gloo_threads, run_spawned
 from vecsketch.distributed import all_reduce_sum, init_process_group, rank_world
 
 pytestmark = pytest.mark.skipif(
