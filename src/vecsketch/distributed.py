@@ -71,9 +71,9 @@ def init_process_group(*args: Any, **kwargs: Any) -> None:
         ...
         torch.distributed.destroy_process_group()
     """
-    try:  # a torch built without dynamo has nothing to load
+    try:
         import torch._dynamo  # noqa: F401
-    except ImportError:  # pragma: no cover - depends on the torch build
+    except Exception:  # pragma: no cover - a build without dynamo: nothing to load or capture
         pass
     _dist().init_process_group(*args, **kwargs)
 
