@@ -32,7 +32,6 @@ def _worker(store: str, out: str) -> None:
     all_reduce_sum([x.grad], "default")
     opt.step()
     rank, world = rank_world("default")
-    del opt, x
     end_process_group()  # raises if a gloo thread is left
     torch.save({"rank": rank, "world": world}, out)
 
