@@ -1,0 +1,246 @@
+"""``SketchConfig``: every setting of a sketch run, as plain values (saved in checkpoints)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from vecsketch._checks import describe, require_positive_int
+
+__all__ = ["SketchConfig"]
+
+_DTYPES = ("float32", "float64")
+
+
+@dataclass
+class SketchConfig:
+    """Every setting of :class:`VideoSketcher` (plain values: it is saved in checkpoints).
+
+    These are the defaults of the library and of the ``vecsketch`` command alike.
+
+    Strokes and optimisation:
+        num_strokes: N strokes per frame (the same index is the same stroke in every frame).
+        steps: Adam steps of the main phase (reference code: 1201).
+        refine_steps: steps of point-only refinement afterwards (reference code: 500).
+        warmup_steps: warm-up steps of the propagated strokes through the atlas (paper: 300;
+            default 0: the strokes tracked along the flow already correspond, and on hard
+            motion the atlas-only warm-up pulled a tenth of them off the object).
+        width: base stroke width in pixels (w); per-frame widths follow the width rule.
+        width_rule: apply sc_t = (sum D^t / max_i sum D^i)^(1/gamma) (False: constant width).
+        gamma, width_method: the width rule's exponent and "paper" | "reference" variant.
+        lr: Adam learning rate on the control points, pixels per step (paper: 1.0).
+        lr_final: the learning rate decays (cosine) to ``lr * lr_final`` over the main phase;
+            the refinement runs at that final rate. Adam moves every point by about the rate
+            per step, so a constant 1 px leaves the points trembling by about a pixel around
+            their optimum, frame by frame: the decay lets them settle (1.0: constant, the
+            paper's).
+        frames_per_step: frames rendered and compared per step (None = all; reference: 22/49).
+            The one knob for it: the sketcher picks the frames and hands the semantic loss
+            exactly those.
+        frames_per_chunk: evaluate a step's frames in chunks of this many, with a backward per
+            chunk (gradients accumulate on the points; the result equals the unchunked step):
+            peak memory then follows the chunk, not the step. None: one chunk.
+        init: where strokes start and their first shape: ``"contours"`` (saliency x contours -
+            the silhouette and the object's main edges - and straight strokes along them) or
+            ``"paper"`` (saliency x (1 - XDoG) and random walks, CLIPasso's).
+        stroke_length: initial stroke length with ``init="contours"``, fraction of the canvas.
+        init_step: random-walk step with ``init="paper"``, fraction of the canvas.
+        temperature: softmax temperature of the point sampling (CLIPasso: 0.3).
+        track_init: propagate the sampled strokes to every frame along the optical flow before
+            the warm-up (:func:`~vecsketch.init.track_strokes`); False: the paper's copies.
+        reanchor_every: every this many main steps (until ``reanchor_until`` of them), strokes
+            that draw no contour in most frames move to contours no stroke draws, tracked to
+            every frame (:func:`~vecsketch.init.reanchor_strokes`); 0: never. Not in the
+            frame-wise baseline.
+        reanchor_until: fraction of the main steps after which strokes are left in place.
+        reanchor_fraction: at most this share of the strokes moves each time.
+        visibility: fade each stroke out in the frames where it draws no contour (farther than
+            ``visibility_threshold`` pixels on average), smoothed over a few frames
+            (:func:`~vecsketch.visibility.stroke_visibility`): the widths carry it.
+        visibility_threshold: see ``visibility``.
+        frame_wise: the per-frame baseline (no atlas, independent init, no temporal terms).
+        mask_targets: with masks, compare against frames whitened outside the mask (the paper's
+            preprocessing: only the object is sketched).
+    Loss weights (0 switches a term off; it then costs nothing):
+        w_semantic: the semantic term; None: the loss's own tuned weight (200 for CLIP, the
+            paper's; :attr:`EdgeStructureLoss.default_weight` for the weights-free fallback).
+        w_consistency: atlas consistency (paper: 3; default 0.3).
+        w_motion: flow-chain consistency between neighbouring frames
+            (:class:`~vecsketch.losses.MotionConsistencyLoss`), per pixel of disagreement
+            (default 0.015). The two temporal weights trade fidelity for coherence only up to a
+            point: on dog, horsejump-high and dance-twirl, scaling both from these defaults up
+            by 3.3x (the previous 1 / 0.05) lowered the flicker by 4-6 % and raised the chamfer
+            by 11-44 %; scaled down further, the flicker rises steeply
+            (``benchmarks/bench_tradeoff.py``, docs/benchmarks.md).
+        w_region: ink off the object (:class:`~vecsketch.losses.ObjectRegionLoss`), per pixel
+            beyond ``region_margin``; uses the masks, else the atlas alpha.
+        region_margin: pixels past the object's silhouette that are free.
+        w_shape: the stroke-shape prior (:class:`~vecsketch.losses.StrokeShapeLoss`): bending,
+            and length beyond ``max_length_factor`` times the initial stroke length, per pixel.
+        max_length_factor: see ``w_shape``.
+        flow_method: optical flow for the motion term and the tracking ("dis" | "farneback").
+    Semantic loss:
+        clip_weights: CLIP weights file for the semantic loss; None looks in
+            ``$VECSKETCH_CLIP_WEIGHTS`` / ``~/.cache/clip`` and otherwise falls back to the
+            weights-free :class:`~vecsketch.losses.EdgeStructureLoss` (with a warning).
+        clip_model: architecture of those weights ("RN101" default, as the paper).
+        semantic_options: keyword arguments of the semantic loss.
+    Atlas (when ``fit`` is not given one):
+        atlas_preset: "default" (CPU minutes) or "nla".
+        atlas_steps: training steps (a step count, so the same settings give the same result).
+        atlas_seconds: optional time budget as well (whichever ends first; a time limit makes
+            the result depend on the machine's speed).
+    Run:
+        seed, device ("cpu" | "cuda"), dtype ("float32" | "float64"),
+        checkpoint_every: steps between checkpoints (with a checkpoint folder),
+        progress: tqdm bars.
+    """
+
+    num_strokes: int = 64
+    steps: int = 500
+    refine_steps: int = 0
+    warmup_steps: int = 0
+    width: float = 1.5
+    width_rule: bool = True
+    gamma: float = 3.0
+    width_method: str = "paper"
+    w_semantic: float | None = None
+    w_consistency: float = 0.3
+    w_motion: float = 0.015
+    w_region: float = 0.05
+    region_margin: float = 2.0
+    w_shape: float = 0.05
+    max_length_factor: float = 2.5
+    lr: float = 0.5
+    lr_final: float = 0.1
+    frames_per_step: int | None = 4
+    frames_per_chunk: int | None = None
+    init: str = "contours"
+    stroke_length: float = 0.08
+    init_step: float = 0.025
+    temperature: float = 0.3
+    track_init: bool = True
+    reanchor_every: int = 50
+    reanchor_until: float = 0.7
+    reanchor_fraction: float = 0.2
+    visibility: bool = True
+    visibility_threshold: float = 3.0
+    flow_method: str = "dis"
+    frame_wise: bool = False
+    mask_targets: bool = True
+    clip_weights: str | None = None
+    clip_model: str = "RN101"
+    semantic_options: dict[str, Any] = field(default_factory=dict)
+    atlas_preset: str = "default"
+    atlas_steps: int | None = 3000
+    atlas_seconds: float | None = None
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"
+    checkpoint_every: int = 50
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("num_strokes", "checkpoint_every"):
+            require_positive_int(name, getattr(self, name))
+        for name in ("steps", "refine_steps", "warmup_steps", "reanchor_every"):
+            require_positive_int(name, getattr(self, name), minimum=0)
+        for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
+            if getattr(self, name) is not None:
+                require_positive_int(name, getattr(self, name))
+        for name in ("width", "lr", "lr_final", "gamma", "init_step", "temperature", "stroke_length",
+                     "max_length_factor"):  # fmt: skip
+            _require_number(name, getattr(self, name), positive=True)
+        for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin",
+                     "visibility_threshold"):  # fmt: skip
+            _require_number(name, getattr(self, name), positive=False)
+        if self.w_semantic is not None:
+            _require_number("w_semantic", self.w_semantic, positive=False)
+        if self.width_method not in ("paper", "reference"):
+            raise ValueError(
+                f"width_method must be 'paper' or 'reference', got {self.width_method!r}"
+            )
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.atlas_preset not in ("default", "nla"):
+            raise ValueError(f"atlas_preset must be 'default' or 'nla', got {self.atlas_preset!r}")
+        for name in ("reanchor_until", "reanchor_fraction"):
+            v = getattr(self, name)
+            _require_number(name, v, positive=False)
+            if v > 1:
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if self.lr_final > 1:
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
+        if self.init not in ("contours", "paper"):
+            raise ValueError(f"init must be 'contours' or 'paper', got {self.init!r}")
+        if self.flow_method not in ("dis", "farneback"):
+            raise ValueError(f"flow_method must be 'dis' or 'farneback', got {self.flow_method!r}")
+        if self.atlas_seconds is not None:
+            _require_number("atlas_seconds", self.atlas_seconds, positive=True)
+        if self.atlas_steps is None and self.atlas_seconds is None:
+            raise ValueError("give the atlas a budget: atlas_steps, atlas_seconds or both")
+        if not isinstance(self.semantic_options, dict):
+            raise TypeError(
+                f"semantic_options must be a dict, got {describe(self.semantic_options)}"
+            )
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(
+                f"device must be a torch device string like 'cpu' or 'cuda', got {self.device!r}"
+            ) from exc
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SketchConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown SketchConfig fields {unknown}")
+        return cls(**dict(d))
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> SketchConfig:
+        """The paper's method as published: copies of the sampled strokes warmed up 300 steps
+        through the atlas, 200 L_semantic + 3 L_consistency (L1, atlas only), Adam at a constant
+        1 px, CLIPasso's initialisation, no flow, region, prior, re-anchoring or visibility.
+        (The defaults differ where the benchmark on hard motion measured better: docs/method.md.)
+        """
+        base = dict(
+            warmup_steps=300,
+            track_init=False,
+            w_semantic=200.0,
+            w_consistency=3.0,
+            w_motion=0.0,
+            w_region=0.0,
+            w_shape=0.0,
+            lr=1.0,
+            lr_final=1.0,
+            init="paper",
+            reanchor_every=0,
+            visibility=False,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """Every field's default value (the CLI takes its defaults from here)."""
+        return cls().to_dict()
+
+    def replace(self, **changes: Any) -> SketchConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _require_number(name: str, v: object, *, positive: bool) -> None:
+    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    if not ok or (v <= 0 if positive else v < 0):
+        want = "a positive number" if positive else "a number >= 0"
+        raise ValueError(f"{name} must be {want}, got {v!r}")
