@@ -75,11 +75,11 @@ def long_clip(dtype: str):
 
     from vecsketch.long_clip import sketch_long_clip
 
-    clip = _clip(frames=14, size=32, dtype=dtype)
+    clip = _clip(frames=20, size=32, dtype=dtype)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return sketch_long_clip(clip, _config(dtype=dtype, steps=6, atlas_steps=30),
-                                chunk_frames=9, overlap=4, progress=False)  # fmt: skip
+                                chunk_frames=12, overlap=4, progress=False)  # fmt: skip
 
 
 CASES = {
