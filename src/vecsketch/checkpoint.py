@@ -18,6 +18,7 @@ import hashlib
 import io
 import os
 import re
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,15 @@ import torch
 from vecsketch._file_errors import describe_content, torch_error_text
 from vecsketch.atomic import atomic_target
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "save_checkpoint",
+    "load_checkpoint",
+    "check_resumable",
+    "clip_fingerprint",
+    "input_fingerprint",
+    "check_same_input",
+]
 
 #: The ``format`` field of a checksummed checkpoint file.
 FORMAT = "vecsketch.checkpoint/2"
@@ -131,3 +140,116 @@ def _state(path: Path, state: Any) -> dict[str, Any]:
             f"cannot read checkpoint {path}: it holds a {type(state).__name__}, expected a dict"
         )
     return state
+
+
+# ---------------------------------------------------------------------------------- resuming
+
+
+def check_resumable(
+    path: str | os.PathLike,
+    saved: Mapping[str, Any],
+    now: Mapping[str, Any],
+    *,
+    may_change: Collection[str] = (),
+    also: str = "",
+) -> None:
+    """The one check of a resumed run's settings: raise ``ValueError`` naming every setting
+    that differs between ``saved`` (the checkpoint's) and ``now`` (this run's), except those in
+    ``may_change`` (budgets and display; ``also`` adds words to what may change).
+
+    Example:
+        >>> from vecsketch.checkpoint import check_resumable
+        >>> check_resumable("sketch.pt", {"steps": 5, "seed": 0}, {"steps": 9, "seed": 0},
+        ...                 may_change=("steps",))          # only a budget changed: fine
+        >>> try:
+        ...     check_resumable("sketch.pt", {"seed": 0}, {"seed": 1})
+        ... except ValueError as e:
+        ...     print(e)
+        cannot resume from sketch.pt: settings changed (['seed']); only [] may change
+    """
+    changed = sorted(k for k in set(saved) | set(now)
+                     if k not in may_change and saved.get(k) != now.get(k))  # fmt: skip
+    if changed:
+        raise ValueError(f"cannot resume from {path}: settings changed ({changed}); only "
+                         f"{list(may_change)}{also} may change")  # fmt: skip
+
+
+def _digest(x: torch.Tensor) -> str:
+    return hashlib.sha256(x.contiguous().numpy().tobytes()).hexdigest()[:16]
+
+
+def _frames8(frames: torch.Tensor) -> torch.Tensor:
+    # 8 bits per channel: what a video file holds, so the same clip read twice (or on another
+    # device, in another dtype) has one fingerprint.
+    return (frames.detach().to("cpu", torch.float64).clamp(0, 1) * 255 + 0.5).floor().to(torch.uint8)
+
+
+def clip_fingerprint(clip: Any) -> str:
+    """SHA-256 (first 16 hex digits) of the clip's frames quantised to 8 bits, and its masks.
+
+    Example:
+        >>> from vecsketch.checkpoint import clip_fingerprint
+        >>> from vecsketch.data import synthetic_clip
+        >>> a, b = synthetic_clip(frames=2, size=16), synthetic_clip(frames=2, size=16, seed=1)
+        >>> clip_fingerprint(a) == clip_fingerprint(a), clip_fingerprint(a) == clip_fingerprint(b)
+        (True, False)
+    """
+    h = hashlib.sha256()
+    h.update(_frames8(clip.frames).numpy().tobytes())
+    if clip.masks is not None:
+        h.update(clip.masks.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def input_fingerprint(clip: Any) -> dict[str, Any]:
+    """What a run was made from, part by part (so that a resume can say what differs): the
+    frame count and size, a digest of the frames (8 bits per channel) and of the masks (None
+    without). Crop and ``--size`` show in both.
+
+    Example:
+        >>> from vecsketch.checkpoint import input_fingerprint
+        >>> from vecsketch.data import synthetic_clip
+        >>> fp = input_fingerprint(synthetic_clip(frames=2, size=16))
+        >>> sorted(fp), fp["shape"]
+        (['frames', 'masks', 'shape'], [2, 16, 16])
+    """
+    T, _, H, W = clip.frames.shape
+    masks = None if clip.masks is None else _digest(clip.masks.detach().cpu())
+    return {"shape": [int(T), int(H), int(W)], "frames": _digest(_frames8(clip.frames)),
+            "masks": masks}  # fmt: skip
+
+
+def check_same_input(path: str | os.PathLike, saved: Mapping[str, Any] | None,
+                     now: Mapping[str, Any]) -> None:  # fmt: skip
+    """Raise ``ValueError`` naming what differs between the input a checkpoint was made from
+    (``saved``, an :func:`input_fingerprint`; None for checkpoints older than fingerprints,
+    which are taken as they are) and this run's (``now``).
+
+    Example:
+        >>> from vecsketch.checkpoint import check_same_input
+        >>> fp = {"shape": [2, 16, 16], "frames": "ab", "masks": None}
+        >>> try:
+        ...     check_same_input("sketch.pt", fp, dict(fp, masks="cd"))
+        ... except ValueError as e:
+        ...     print(e)
+        cannot resume from sketch.pt: it was made from the same frames without masks, this run has masks; resume with the same clip, masks, crop and size, or start afresh
+    """
+    if saved is None:
+        return
+    if list(saved.get("shape", [])) != list(now["shape"]):
+        t0, h0, w0 = saved.get("shape", ["?"] * 3)
+        t1, h1, w1 = now["shape"]
+        what = f"{t0} frames of {w0}x{h0}, this run's clip is {t1} frames of {w1}x{h1}"
+    elif saved.get("frames") != now["frames"]:
+        what = "other frames (same count and size: another clip, crop or frame range)"
+    elif saved.get("masks") != now["masks"]:
+        if saved.get("masks") is None:
+            what = "the same frames without masks, this run has masks"
+        elif now["masks"] is None:
+            what = "the same frames with masks, this run has none"
+        else:
+            what = "the same frames with other masks"
+    else:
+        return
+    raise ValueError(f"cannot resume from {path}: it was made from {what}; resume with the same "
+                     "clip, masks, crop and size, or start afresh")  # fmt: skip

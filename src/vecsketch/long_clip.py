@@ -45,9 +45,9 @@ import torch
 
 from vecsketch._checks import describe, require_positive_int
 from vecsketch.atomic import write_text_atomic
-from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.checkpoint import check_resumable, load_checkpoint, save_checkpoint
 from vecsketch.sketch_video import SketchVideo
-from vecsketch.sketcher import _RESUMABLE, SketchConfig, StrokeAnchor, VideoSketcher
+from vecsketch.sketcher import RESUMABLE, SketchConfig, StrokeAnchor, VideoSketcher
 from vecsketch.video import Clip, ClipReader
 
 __all__ = [
@@ -241,11 +241,12 @@ def _join(tail: Clip, new: Clip) -> Clip:
     )
 
 
-def _summary(video: SketchVideo, sketcher: VideoSketcher) -> dict[str, Any]:
-    last = sketcher.history[-1] if sketcher.history else {}
+def _summary(video: SketchVideo) -> dict[str, Any]:
+    history = video.meta.get("history", [])
+    last = history[-1] if history else {}
     return dict(losses=video.meta.get("losses", {}),
                 final={k: v for k, v in last.items() if isinstance(v, float)},
-                timings=dict(sketcher.timings))  # fmt: skip
+                timings=dict(video.meta.get("timings", {})))  # fmt: skip
 
 
 def _load_result(path: Path, index: int, span: tuple[int, int], config: SketchConfig):
@@ -256,12 +257,9 @@ def _load_result(path: Path, index: int, span: tuple[int, int], config: SketchCo
         raise ValueError(f"cannot resume from {path}: it holds chunk {state['index']} (frames "
                          f"{state['start']}:{state['stop']}), the plan's chunk {index} is frames "
                          f"{span[0]}:{span[1]}")  # fmt: skip
-    saved, now = json.loads(state["config"]), config.to_dict()
-    changed = sorted(k for k in set(saved) | set(now)
-                     if k not in _RESUMABLE and k != "clip_weights" and saved.get(k) != now.get(k))  # fmt: skip
-    if changed:
-        raise ValueError(f"cannot resume from {path}: settings changed ({changed}); only "
-                         f"{list(_RESUMABLE)} may change (they apply to the chunks still to run)")  # fmt: skip
+    check_resumable(path, json.loads(state["config"]), config.to_dict(),
+                    may_change=RESUMABLE + ("clip_weights",),
+                    also=" (they apply to the chunks still to run)")  # fmt: skip
     return ChunkResult(index=index, start=span[0], stop=span[1], points=state["points"],
                        widths=state["widths"], base_widths=state["base_widths"],
                        colors=state["colors"], meta=json.loads(state["meta"]))  # fmt: skip
@@ -469,8 +467,8 @@ def _sketch_chunks(frames, sketcher, chunk_frames, overlap, stitch, anchor_weigh
             anchor=anchor,
         )
         res = ChunkResult(index=k, start=start, stop=stop, points=video.points,
-                          widths=video.widths, base_widths=sketcher.widths.to(video.widths),
-                          colors=video.colors, meta=_summary(video, sketcher))  # fmt: skip
+                          widths=video.widths, base_widths=video.base_widths.to(video.widths),
+                          colors=video.colors, meta=_summary(video))  # fmt: skip
         if result_path is not None and lead:
             save_checkpoint(result_path, dict(res.state(), config=json.dumps(config.to_dict())))
         results.append(res)
@@ -478,7 +476,6 @@ def _sketch_chunks(frames, sketcher, chunk_frames, overlap, stitch, anchor_weigh
             nxt = plan[k + 1][0]
             tail = _kept(clip, nxt - start)  # the next chunk's shared frames
         del clip, video
-        sketcher.atlas = sketcher.motion = None  # the chunk's atlas and flow go with it
         say(f"{head}: done in {time.perf_counter() - t0:.0f} s")
         if on_chunk is not None:
             on_chunk(res)

@@ -36,6 +36,12 @@ class SketchVideo:
         height, width: canvas size in pixels.
         fps: frames per second for playback.
         meta: free-form JSON-serialisable information (config, losses, source clip).
+        atlas, motion, base_widths: what the fit that made it built, when it was made by
+            :meth:`VideoSketcher.fit <vecsketch.VideoSketcher.fit>` (else None): the trained
+            :class:`~vecsketch.atlas.LayeredAtlas`, the clip's
+            :class:`~vecsketch.metrics.Motion`, and the (T, N) widths before the visibility fade
+            (what a :class:`~vecsketch.StrokeAnchor` of the next chunk starts from). They stay
+            in memory: :meth:`save` writes the strokes alone.
 
     Example:
         >>> import torch
@@ -53,6 +59,9 @@ class SketchVideo:
     width: int
     fps: float = 24.0
     meta: dict[str, Any] = field(default_factory=dict)
+    atlas: Any = field(default=None, repr=False, compare=False)
+    motion: Any = field(default=None, repr=False, compare=False)
+    base_widths: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         require_tensor("points", self.points)

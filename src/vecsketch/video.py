@@ -122,6 +122,31 @@ class Clip:
             background_affine=cut(self.background_affine),
         )
 
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Clip:
+        """The clip with its frames on ``device`` in ``dtype`` (float32 or float64) and its masks
+        on ``device`` (still bool); the ground-truth affines stay float64 on the CPU. Returns
+        ``self`` when nothing changes (like ``Tensor.to``), else a new clip: this one is not
+        modified.
+
+        Example:
+            >>> import torch
+            >>> from vecsketch.data import synthetic_clip
+            >>> clip = synthetic_clip(frames=2, size=16)
+            >>> clip.to(dtype=torch.float64).frames.dtype, clip.to("cpu") is clip
+            (torch.float64, True)
+        """
+        device = self.frames.device if device is None else torch.device(device)
+        dtype = self.frames.dtype if dtype is None else dtype
+        if dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if self.frames.device == device and self.frames.dtype == dtype:
+            return self
+        return replace(
+            self,
+            frames=self.frames.to(device=device, dtype=dtype),
+            masks=None if self.masks is None else self.masks.to(device),
+        )
+
 
 # ----------------------------------------------------------------------------- reading
 

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,12 @@ from vecsketch.atlas import losses as L
 from vecsketch.atlas.colour import BACKGROUND, FOREGROUND
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.model import LayeredAtlas
-from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.checkpoint import (
+    check_resumable,
+    clip_fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from vecsketch.distributed import (
     all_gather_int64,
     all_reduce_gradients,
@@ -37,23 +43,13 @@ from vecsketch.distributed import (
     resolve_process_group,
 )
 from vecsketch.flow import FlowField, compute_flow
-from vecsketch.interrupt import InterruptFlag
+from vecsketch.phases import PhaseRunner, raise_on_every_rank
 from vecsketch.video import Clip
 
 CHECKPOINT_NAME = "atlas_train.pt"
 TRAIN_FORMAT = "vecsketch.atlas-train/1"
 # Settings that may change between a run and its resumption (budget and bookkeeping only).
 _RESUMABLE_CHANGES = {"steps", "max_seconds", "checkpoint_every"}
-
-
-def clip_fingerprint(clip) -> str:
-    """SHA-256 (first 16 hex digits) of the clip's frames quantised to 8 bits, and its masks."""
-    h = hashlib.sha256()
-    f = (clip.frames.detach().to("cpu", torch.float64).clamp(0, 1) * 255 + 0.5).floor()
-    h.update(f.to(torch.uint8).numpy().tobytes())
-    if clip.masks is not None:
-        h.update(clip.masks.detach().cpu().numpy().tobytes())
-    return h.hexdigest()[:16]
 
 
 class _Data:
@@ -361,8 +357,9 @@ def fit_atlas(
     callback: Callable[[int, dict[str, float], LayeredAtlas], None] | None = None,
     log_every: int = 50,
     process_group: Any = "auto",
+    cache: str | os.PathLike | None = None,
 ) -> LayeredAtlas:
-    """Train a layered neural atlas on ``clip``.
+    """Train a layered neural atlas on ``clip`` (or load the one ``cache`` holds).
 
     Args:
         clip: a :class:`~vecsketch.video.Clip` (frames (T, 3, H, W), optional masks); at least
@@ -392,6 +389,10 @@ def fit_atlas(
             whole step's); a KeyboardInterrupt from it on any process stops all of them at that
             step.
         log_every: record the loss terms in ``atlas.info["history"]`` every this many steps.
+        cache: a file for the trained atlas (``LayeredAtlas.save``): when it exists and holds
+            an atlas of this clip (its fingerprint) with these settings and dtype, that atlas is
+            returned without training; otherwise the atlas is trained and saved there (by rank
+            0), replacing what was there (with a warning naming what differed).
         process_group: data-parallel training over ``torch.distributed``
             (:mod:`vecsketch.distributed`): ``"auto"`` uses the default group when it is
             initialised with more than one process, None trains in this process alone, or pass
@@ -441,6 +442,11 @@ def fit_atlas(
                 f"{4 * world}"
             )
 
+    if cache is not None:
+        cached = _cached_atlas(Path(cache), fingerprint, cfg, dtype, dev)
+        if cached is not None:
+            return cached
+
     if flow is None and len(clip) > 1 and (cfg.flow_weight > 0 or cfg.alpha_flow_weight > 0):
         flow = _flow_from_main(clip, cfg, group, rank, dev)
 
@@ -471,7 +477,7 @@ def fit_atlas(
             state = _read_checkpoint(ckpt_path, fingerprint, cfg, world)
         except Exception as exc:  # raised on every process below, so that none waits
             error = exc
-        _raise_everywhere(error, group, dev, "reading the checkpoint")
+        raise_on_every_rank(error, group, dev, "reading the checkpoint")
         atlas.load_state_dict(state["atlas"]["model"])
         opt.load_state_dict(state["optimizer"])
         for g, base in zip(opt.param_groups, state["base_lrs"], strict=True):
@@ -490,7 +496,9 @@ def fit_atlas(
             # Every process built the same atlas from the same seed; rank 0's copy is sent
             # anyway so that nondeterministic kernels (GPU) cannot leave them apart.
             broadcast_module(atlas, group)
-            elapsed = _sync_step(group, rank, dev, elapsed, False, False)[0]
+            clock = torch.tensor([elapsed if rank == 0 else 0.0], dtype=torch.float64, device=dev)
+            all_reduce_sum([clock], group)  # rank 0's clock for everyone
+            elapsed = float(clock)
 
     def save(reason: str, *, together: bool = True) -> None:
         # together: every process calls save at this point (rank 0's failure is then raised
@@ -519,103 +527,97 @@ def fit_atlas(
             except Exception as exc:
                 error = exc
         if together:
-            _raise_everywhere(error, group, dev, "writing the checkpoint")
+            raise_on_every_rank(error, group, dev, "writing the checkpoint")
         elif error is not None:
             raise error
 
-    bar = None
-    if progress and rank == 0:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=step, desc="atlas", unit="step", dynamic_ncols=True)
-    reason = "steps"
-    agreed = False
     params = list(atlas.parameters())
     atlas.train()
-    try:
-        with InterruptFlag() as flag:
-            t_start = time.perf_counter()
-            base_elapsed = elapsed
-            while step < cfg.steps:
-                if cfg.max_seconds is not None and elapsed >= cfg.max_seconds:
-                    reason = "max_seconds"
-                    break
-                frac = step / cfg.steps
-                if cfg.max_seconds is not None:
-                    frac = max(frac, elapsed / cfg.max_seconds)
-                decay = cfg.lr_final ** min(frac, 1.0)
-                for g in opt.param_groups:
-                    g["lr"] = g["base_lr"] * decay
-                parts = trainer.losses(step)
-                total = sum(trainer.weight(k) * v for k, v in parts.items())
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                if world > 1:
-                    # Each process holds its share of every term: one collective sums the
-                    # gradients and the loss values.
-                    values = torch.stack([v.detach() for v in parts.values()] + [total.detach()])
-                    all_reduce_gradients(params, group, extra=[values])
-                    parts = dict(zip(parts, values[:-1], strict=True))
-                    total = values[-1]
-                opt.step()
-                step += 1
-                elapsed = base_elapsed + (time.perf_counter() - t_start)
-                logs = None
-                if callback is not None or step % log_every == 0 or bar is not None:
-                    logs = {k: float(v.detach()) for k, v in parts.items()}
-                    logs["loss"] = float(total.detach())
-                    logs["psnr"] = -10 * math.log10(max(logs["rgb"] / 3, 1e-12))
-                    logs["seconds"] = elapsed
-                if step % log_every == 0 and logs is not None:
-                    history.append({"step": step, **logs})
-                if bar is not None and logs is not None:
-                    bar.update(1)
-                    if step % 10 == 0:
-                        bar.set_postfix(loss=f"{logs['loss']:.3g}", psnr=f"{logs['psnr']:.1f}")
-                # Callbacks and checkpoint writes do not count towards the time budget.
-                t_pause = time.perf_counter()
-                stop = False
-                if world == 1:
-                    if callback is not None:
-                        callback(step, logs, atlas)
-                    stop = flag.hit
-                else:
-                    failed = None
-                    if callback is not None:
-                        try:
-                            callback(step, logs, atlas)
-                        except KeyboardInterrupt:
-                            stop = True
-                        except Exception as exc:
-                            failed = exc
-                    # Rank 0's clock, and a stop or a failure on any process, for everyone:
-                    # all processes leave the loop after the same step.
-                    elapsed, stop, any_failed = _sync_step(
-                        group, rank, dev, elapsed, stop or flag.hit, failed is not None
-                    )
-                    if any_failed:
-                        if failed is not None:
-                            raise failed
-                        raise RuntimeError(f"the callback failed on another process at step {step}")
-                if ckpt_path is not None and step % cfg.checkpoint_every == 0:
-                    save("checkpoint")
-                t_start += time.perf_counter() - t_pause
-                # Distributed, only the agreed flag counts: a signal that arrives after the
-                # exchange is seen by the next step's.
-                if stop:
-                    agreed = True
-                    raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        # A stop agreed at the end of a step (or any stop in one process) leaves every process
-        # at the same point; a second signal may have hit one of them inside a collective.
-        save("interrupted", together=world == 1 or agreed)
-        if bar is not None:
-            bar.close()
-        raise
-    if bar is not None:
-        bar.close()
+
+    def one_step(i: int) -> dict[str, float] | None:
+        nonlocal step
+        frac = i / cfg.steps
+        if cfg.max_seconds is not None:
+            frac = max(frac, runner.elapsed / cfg.max_seconds)
+        decay = cfg.lr_final ** min(frac, 1.0)
+        for g in opt.param_groups:
+            g["lr"] = g["base_lr"] * decay
+        parts = trainer.losses(i)
+        total = sum(trainer.weight(k) * v for k, v in parts.items())
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if world > 1:
+            # Each process holds its share of every term: one collective sums the gradients
+            # and the loss values.
+            values = torch.stack([v.detach() for v in parts.values()] + [total.detach()])
+            all_reduce_gradients(params, group, extra=[values])
+            parts = dict(zip(parts, values[:-1], strict=True))
+            total = values[-1]
+        opt.step()
+        step = i + 1
+        logs = None
+        if callback is not None or step % log_every == 0 or runner.progress:
+            logs = {k: float(v.detach()) for k, v in parts.items()}
+            logs["loss"] = float(total.detach())
+            logs["psnr"] = -10 * math.log10(max(logs["rgb"] / 3, 1e-12))
+            # the clock as the runner will have it after this step (its time budget's)
+            logs["seconds"] = runner.clock()
+        if step % log_every == 0 and logs is not None:
+            history.append({"step": step, **logs})
+        return logs
+
+    def saver(reason: str) -> None:
+        nonlocal elapsed
+        elapsed = runner.elapsed
+        save(reason, together=reason != "interrupted" or world == 1 or runner.agreed)
+
+
+    runner = PhaseRunner(cfg.steps, first=step, desc="atlas", progress=progress, lead=rank == 0,
+                         checkpoint_every=cfg.checkpoint_every if ckpt_path else None,
+                         save=saver, process_group=group, device=dev,
+                         max_seconds=cfg.max_seconds, elapsed=elapsed, postfix_every=10,
+                         postfix=lambda logs: dict(loss=f"{logs['loss']:.3g}",
+                                                   psnr=f"{logs['psnr']:.1f}"))  # fmt: skip
+    user_callback = None
+    if callback is not None:
+
+        def user_callback(i: int, logs) -> None:
+            callback(i + 1, logs, atlas)
+
+    reason = runner.run(one_step, callback=user_callback)
+    elapsed = runner.elapsed
     save(reason)
     atlas.info = _info(cfg, step, elapsed, reason, history, fingerprint)
+    atlas.eval()
+    if cache is not None and rank == 0:
+        atlas.save(cache)
+    return atlas
+
+
+def _cached_atlas(path: Path, fingerprint: str, cfg: AtlasConfig, dtype, device):
+    """The atlas ``path`` holds when it was trained on this clip with these settings and
+    dtype; else None (with a warning naming what differed, when there is a file)."""
+    if not path.is_file():
+        return None
+    try:
+        atlas = LayeredAtlas.load(path, map_location=device)
+    except (ValueError, OSError) as exc:
+        warnings.warn(f"the atlas cache {path} cannot be read ({exc}); training anew", UserWarning,
+                      stacklevel=3)  # fmt: skip
+        return None
+    differ = []
+    if atlas.info.get("clip_fingerprint") != fingerprint:
+        differ.append("the clip")
+    old = {k: v for k, v in atlas.config.to_dict().items() if k != "checkpoint_every"}
+    new = {k: v for k, v in cfg.to_dict().items() if k != "checkpoint_every"}
+    if old != new:
+        differ.append(f"settings {sorted(k for k in new if old.get(k) != new[k])}")
+    if next(atlas.parameters()).dtype != dtype:
+        differ.append("the dtype")
+    if differ:
+        warnings.warn(f"the atlas cache {path} was trained with another {', '.join(differ)}; "
+                      "training anew (it will be replaced)", UserWarning, stacklevel=3)  # fmt: skip
+        return None
     return atlas.eval()
 
 
@@ -629,10 +631,10 @@ def _read_checkpoint(path: Path, fingerprint: str, cfg: AtlasConfig, world: int)
             f"{state['fingerprint']} != {fingerprint})"
         )
     old = AtlasConfig.from_dict(state["atlas"]["config"]).to_dict()
-    new = cfg.to_dict()
-    diff = sorted(k for k in new if new[k] != old[k] and k not in _RESUMABLE_CHANGES)
-    if diff:
-        raise ValueError(f"{path} was trained with different settings: {diff}")
+    try:
+        check_resumable(path, old, cfg.to_dict(), may_change=sorted(_RESUMABLE_CHANGES))
+    except ValueError as exc:
+        raise ValueError(f"{exc} (it was trained with different settings)") from None
     saved_world = int(state.get("world_size", 1))
     if saved_world != world:
         raise ValueError(
@@ -640,32 +642,6 @@ def _read_checkpoint(path: Path, fingerprint: str, cfg: AtlasConfig, world: int)
             f"{world}; resume it with {saved_world} process(es)"
         )
     return state
-
-
-def _raise_everywhere(error: BaseException | None, group: Any, device: torch.device, what: str):
-    """Raise ``error`` here and a RuntimeError on every other process of ``group`` (so that none
-    of them goes on to wait in a collective the failed one never joins)."""
-    if group is not None:
-        rows = all_gather_int64([error is not None], group, device=device)
-        failed = [r for r, (e,) in enumerate(rows) if e]
-        if error is None and failed:
-            raise RuntimeError(f"{what} failed on rank(s) {failed}; see their error")
-    if error is not None:
-        raise error
-
-
-def _sync_step(
-    group: Any, rank: int, device: torch.device, elapsed: float, stop: bool, failed: bool
-) -> tuple[float, bool, bool]:
-    """Rank 0's ``elapsed``, whether any process asked to stop, whether any failed."""
-    v = torch.tensor(
-        [elapsed if rank == 0 else 0.0, float(stop), float(failed)],
-        dtype=torch.float64,
-        device=device,
-    )
-    all_reduce_sum([v], group)
-    e, s, f = v.tolist()
-    return e, s > 0, f > 0
 
 
 def _flow_from_main(clip: Clip, cfg: AtlasConfig, group: Any, rank: int, device) -> FlowField:
@@ -679,7 +655,7 @@ def _flow_from_main(clip: Clip, cfg: AtlasConfig, group: Any, rank: int, device)
             flow = compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
         except Exception as exc:
             error = exc
-    _raise_everywhere(error, group, device, "computing the optical flow")
+    raise_on_every_rank(error, group, device, "computing the optical flow")
     t, h, w = len(clip) - 1, clip.height, clip.width
     if flow is None:
         flow = FlowField(

@@ -31,7 +31,14 @@ from vecsketch._checks import describe, require_float, require_shape, require_te
 from vecsketch.bezier import evaluate
 from vecsketch.flow import sample_bilinear
 
-__all__ = ["ReanchorResult", "stroke_usefulness", "uncovered_contours", "reanchor_strokes"]
+__all__ = [
+    "ReanchorResult",
+    "stroke_usefulness",
+    "uncovered_contours",
+    "reanchor_strokes",
+    "Contours",
+    "ReanchorPolicy",
+]
 
 
 def stroke_usefulness(points: torch.Tensor, distance: torch.Tensor, *, samples: int = 8) -> torch.Tensor:
@@ -159,3 +166,107 @@ def reanchor_strokes(
     tracked, _ = track_strokes(new, frames, motion)
     out[:, bad.to(points.device)] = tracked.to(out.dtype)
     return ReanchorResult(out, bad.cpu(), useful, frames.cpu())
+
+
+@dataclass
+class Contours:
+    """The targets' contour maps and their distance fields, computed once per run (the
+    re-anchoring and the visibility fade read them).
+
+    Attributes:
+        maps: (T, 1, H, W) float contour maps in {0, 1}.
+        distance: (T, 1, H, W) float pixels from the nearest contour pixel.
+    """
+
+    maps: torch.Tensor
+    distance: torch.Tensor
+
+    @classmethod
+    def of(cls, targets: torch.Tensor, masks: torch.Tensor | None = None) -> Contours:
+        """The contours of ``targets`` (T, 3, H, W) in [0, 1] (the object's silhouette and main
+        edges; ``masks`` (T, 1, H, W) bool or None).
+
+        Example:
+            >>> from vecsketch.data import synthetic_clip
+            >>> from vecsketch.init.reanchor import Contours
+            >>> clip = synthetic_clip(frames=2, size=32)
+            >>> c = Contours.of(clip.frames, clip.masks)
+            >>> tuple(c.maps.shape), bool((c.distance[c.maps > 0.5] == 0).all())
+            ((2, 1, 32, 32), True)
+        """
+        from vecsketch.losses.region import distance_to_region
+        from vecsketch.losses.structure import contour_map
+
+        maps = contour_map(targets, masks)
+        return cls(maps, distance_to_region(maps > 0.5).to(targets.device))
+
+
+class ReanchorPolicy:
+    """When and how a run re-anchors its strokes: every ``reanchor_every`` main steps until
+    ``reanchor_until`` of them, at most ``reanchor_fraction`` of the strokes
+    (:func:`reanchor_strokes`), with the sketch's ink rendered when it is due.
+
+    Args:
+        config: a :class:`~vecsketch.SketchConfig` (the ``reanchor_*`` settings, the stroke
+            length of a new stroke).
+        contours: the run's :class:`Contours`.
+        motion: the clip's :class:`~vecsketch.metrics.Motion` (new strokes are tracked along it).
+        widths: (T, N) widths to render the ink with; colors: (N, 4) RGBA.
+        process_group: distributed, every process continues from rank 0's choice.
+
+    Calling it, ``policy(points, optimizer, step, total, generator)``, moves the strokes in
+    place when it is due, clears their Adam moments and returns how many moved;
+    ``policy.log`` lists every move (``{"step": s, "moved": [indices]}``).
+
+    Example:
+        >>> from vecsketch import SketchConfig
+        >>> from vecsketch.init.reanchor import ReanchorPolicy
+        >>> ReanchorPolicy.is_due(SketchConfig(reanchor_every=50), 100, 500)
+        True
+    """
+
+    def __init__(self, config, contours: Contours, motion, widths, colors, process_group=None):
+        self.config, self.group = config, process_group
+        self.motion, self.widths, self.colors = motion, widths, colors
+        self.contours = contours
+        self.size = contours.maps.shape[-2:]
+        self.log: list[dict] = []
+
+    @staticmethod
+    def is_due(config, step: int, total: int) -> bool:
+        """Whether the policy acts before main step ``step`` of ``total``."""
+        c = config
+        return step > 0 and step % c.reanchor_every == 0 and step <= c.reanchor_until * total
+
+    def __call__(self, points, opt, step: int, total: int, g: torch.Generator) -> int:
+        from vecsketch.imaging import ink
+        from vecsketch.init.initial import new_stroke_length
+        from vecsketch.raster import render_strokes
+
+        if not self.is_due(self.config, step, total):
+            return 0
+        c = self.config
+        h, w = self.size
+        with torch.no_grad():
+            drawn = render_strokes(points.detach(), self.widths,
+                                   self.colors.expand(points.shape[0], -1, -1), height=h, width=w)
+            res = reanchor_strokes(points.detach(), contours=self.contours.maps,
+                                   distance=self.contours.distance, ink=ink(drawn),
+                                   motion=self.motion, length=new_stroke_length(c, h, w),
+                                   max_fraction=c.reanchor_fraction, generator=g)  # fmt: skip
+            new = res.points
+            if self.group is not None:  # every process continues from rank 0's choice
+                from vecsketch.distributed import broadcast_tensors
+
+                new = new.contiguous().clone()
+                broadcast_tensors([new], self.group)
+            points.copy_(new)
+            idx = res.replaced.to(points.device)
+            if idx.numel():
+                # the moved strokes start afresh: no momentum from where they were
+                for key in ("exp_avg", "exp_avg_sq"):
+                    buf = opt.state.get(points, {}).get(key)
+                    if buf is not None:
+                        buf[:, idx] = 0
+        self.log.append(dict(step=step, moved=res.replaced.tolist()))
+        return int(res.replaced.numel())

@@ -28,6 +28,10 @@ Fields (all optional):
 - ``generator``: a ``torch.Generator`` for any other random draw of the step (the sketcher's
   own, whose state it checkpoints, so a resumed run draws what the uninterrupted one would).
 - ``extras``: dict, anything else a custom loss wants.
+- ``atlas``: the run's trained :class:`~vecsketch.atlas.LayeredAtlas` (frozen; its
+  ``map_foreground(xy, t)`` gives atlas coordinates), or None in the frame-wise baseline.
+- ``motion``: the clip's :class:`~vecsketch.metrics.Motion` (checked optical flow between
+  neighbouring frames), or None.
 
 Losses whose value depends on the images (they require ``rendered``) return the *mean* over the
 B images (each image weighs the same); that is what lets a step be split into chunks of frames,
@@ -37,7 +41,10 @@ Losses that need only ``points`` (:class:`~vecsketch.losses.ConsistencyLoss`, ..
 called with the points as their one positional argument: ``loss(points)``.
 
 To write a loss, subclass :class:`SketchLoss`, set ``requires`` and implement
-``compute(self, ctx) -> Tensor``.
+``compute(self, ctx) -> Tensor``. ``requires`` is also the contract with the composer
+(:mod:`vecsketch.losses.terms`): it supplies every field a term declares (the atlas and the
+motion included) and refuses, before the first step, a term that declares nothing or something
+the run does not have.
 """
 
 from __future__ import annotations
@@ -62,7 +69,7 @@ class LossContext:
     """Everything a loss may look at in one optimisation step (see the module docstring).
 
     Shapes: points (T, N, 4, 2); rendered and targets (B, 3, H, W) in [0, 1]; frames (B,) int64;
-    widths (T, N); seeds (B,) int64.
+    widths (T, N); seeds (B,) int64; atlas and motion: the run's objects.
     """
 
     points: torch.Tensor | None = None
@@ -75,6 +82,8 @@ class LossContext:
     seeds: torch.Tensor | None = None
     generator: torch.Generator | None = None
     extras: dict[str, Any] = field(default_factory=dict)
+    atlas: Any = None
+    motion: Any = None
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

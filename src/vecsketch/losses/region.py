@@ -31,7 +31,7 @@ from vecsketch.flow import sample_bilinear
 from vecsketch.losses.atlas import _check_points, _check_reduction
 from vecsketch.losses.base import LossContext, SketchLoss
 
-__all__ = ["ObjectRegionLoss", "distance_to_region", "region_from_alpha"]
+__all__ = ["ObjectRegionLoss", "distance_to_region", "region_from_alpha", "object_region"]
 
 
 def distance_to_region(masks: torch.Tensor) -> torch.Tensor:
@@ -67,6 +67,25 @@ def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tens
     if not 0.0 < threshold < 1.0:
         raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
     return alpha > threshold
+
+
+def object_region(masks: torch.Tensor | None, atlas=None, num_frames: int | None = None):
+    """The object's region of a clip: its ``masks`` (T, 1, H, W) bool when it has them, else
+    the atlas's alpha > 0.5 in each of ``num_frames`` frames, else None (no region known).
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.losses.region import object_region
+        >>> masks = torch.zeros(2, 1, 8, 8, dtype=torch.bool)
+        >>> object_region(masks) is masks, object_region(None) is None
+        (True, True)
+    """
+    if masks is not None:
+        return masks
+    if atlas is None or not hasattr(atlas, "alpha") or num_frames is None:
+        return None
+    alpha = torch.stack([atlas.alpha(t) for t in range(num_frames)])
+    return region_from_alpha(alpha)
 
 
 class ObjectRegionLoss(SketchLoss):
