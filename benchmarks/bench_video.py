@@ -233,9 +233,9 @@ cfg = SketchConfig(num_strokes=64, steps=1, warmup_steps=0, frames_per_step=fram
 sk = VideoSketcher(cfg, semantic=semantic)
 with PeakRSS() as mem:
     t = time.perf_counter()
-    sk.fit(clip, atlas=atlas)
+    video = sk.fit(clip, atlas=atlas)
     wall = time.perf_counter() - t
-st = {{k[5:-8]: v for k, v in sk.timings.items() if k.startswith("step_")}}
+st = {{k[5:-8]: v for k, v in video.meta["timings"].items() if k.startswith("step_")}}
 print(json.dumps(dict(frames=frames, chunk=chunk, views=views, step_s=sum(st.values()),
                       peak_mb=mem.mb, fit_s=wall, **{{f"{{k}}_s": v for k, v in st.items()}})))
 """
@@ -257,12 +257,12 @@ def step_cost(args) -> list[dict]:
         out.append(row)
         label = f"{frames} frames x 5 views" + (f", chunks of {chunk}" if chunk else ", one chunk")
         print(f"{label:<36} step {row['step_s']:.1f} s (render {row['render_s']:.2f}, semantic "
-              f"{row['semantic_s']:.1f}, points {row['consistency_s']:.2f}, backward "
+              f"{row['frame_terms_s']:.1f}, points {row['point_terms_s']:.2f}, backward "
               f"{row['backward_s']:.1f}), peak RSS {row['peak_mb']:.0f} MB", flush=True)  # fmt: skip
     base, chunked = out[0], out[1]
     chunks = math.ceil(chunked["frames"] / chunked["chunk"])
-    per_chunk = base["step_s"] - base["consistency_s"] - base["optimizer_s"]
-    expected = chunks * per_chunk + base["consistency_s"] + base["optimizer_s"]
+    per_chunk = base["step_s"] - base["point_terms_s"] - base["optimizer_s"]
+    expected = chunks * per_chunk + base["point_terms_s"] + base["optimizer_s"]
     ratio = chunked["step_s"] / expected
     print(f"chunked step / sum of its {chunks} chunks unchunked = {ratio:.3f} "
           f"({'MET' if ratio <= 1.1 else 'MISS'} <= 1.10); peak {chunked['peak_mb']:.0f} MB "

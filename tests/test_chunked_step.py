@@ -168,8 +168,8 @@ def test_one_knob_for_frames_per_step_and_the_atlas_follows_the_dtype(clip):
     sk = VideoSketcher(cfg)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sk.fit(clip)
-    assert next(sk.atlas.parameters()).dtype == torch.float64  # trained in the config's dtype
+        video = sk.fit(clip)
+    assert next(video.atlas.parameters()).dtype == torch.float64  # trained in the config's dtype
     with pytest.warns(UserWarning, match="clip_weights.*ignored"):
         VideoSketcher(cfg.replace(clip_weights="RN101.pt"), semantic=_semantic())
 

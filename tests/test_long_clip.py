@@ -188,9 +188,8 @@ def test_one_sketch_video_continuous_across_the_seams(clip):
     alone = []
     for k, (a, b) in enumerate(plan_chunks(30, CHUNK, OVERLAP)):
         part = clip.subclip(a, b)
-        sk = VideoSketcher(small(seed=k))
-        v = sk.fit(part, atlas=AffineAtlas(part))
-        alone.append(ChunkResult(k, a, b, v.points, v.widths, sk.widths, v.colors))
+        v = VideoSketcher(small(seed=k)).fit(part, atlas=AffineAtlas(part))
+        alone.append(ChunkResult(k, a, b, v.points, v.widths, v.base_widths, v.colors))
     assert not continuous(stitch_chunks(alone, mode="blend")[0])
 
 

@@ -131,16 +131,19 @@ def test_custom_and_replaced_losses(clip):
 
 
 def test_frame_wise_needs_no_atlas_and_has_no_consistency(clip):
-    sk = VideoSketcher(small(frame_wise=True))
-    video = sk.fit(clip)
-    assert sk.atlas is None and "consistency" not in video.meta["history"][-1]
+    video = VideoSketcher(small(frame_wise=True)).fit(clip)
+    assert video.atlas is None and video.motion is None
+    assert "consistency" not in video.meta["history"][-1]
 
 
 def test_step_timings_are_reported(clip):
-    sk = VideoSketcher(small())
-    sk.fit(clip, atlas=AffineAtlas(clip))
-    for k in ("render", "semantic", "consistency", "backward"):
-        assert sk.timings[f"step_{k}_seconds"] >= 0
+    video = VideoSketcher(small()).fit(clip, atlas=AffineAtlas(clip))
+    timings = video.meta["timings"]
+    for k in ("render", "frame_terms", "point_terms", "backward", "optimizer"):
+        assert timings[f"step_{k}_seconds"] >= 0
+    for k in ("atlas", "flow", "init", "total"):
+        assert timings[f"{k}_seconds"] >= 0
+    assert timings["total_seconds"] >= timings["flow_seconds"] + timings["init_seconds"]
 
 
 @pytest.mark.parametrize(

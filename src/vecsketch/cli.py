@@ -629,9 +629,9 @@ def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) ->
         _remove_run_outputs(out, keep_checkpoints=True, inputs=inputs)
         video.save(out / "sketch.npz")  # the result is safe before any export runs
         paths = {}
-        if reader is None and sketcher.atlas is not None:
-            paths["atlas"] = sketcher.atlas.save(out / "atlas.pt")
-            sketcher.atlas.export(out / "atlas", clip)
+        if reader is None and video.atlas is not None:
+            paths["atlas"] = video.atlas.save(out / "atlas.pt")
+            video.atlas.export(out / "atlas", clip)
             paths["atlas outputs"] = out / "atlas"
         video, background = _apply(video, args, stream=reader is not None)
         if reader is None:

@@ -45,7 +45,13 @@ import torch
 
 from vecsketch._checks import describe, require_positive_int
 from vecsketch.atomic import write_text_atomic
-from vecsketch.checkpoint import check_resumable, load_checkpoint, save_checkpoint
+from vecsketch.checkpoint import (
+    check_resumable,
+    check_same_input,
+    input_fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.sketcher import RESUMABLE, SketchConfig, StrokeAnchor, VideoSketcher
 from vecsketch.video import Clip, ClipReader
@@ -260,9 +266,10 @@ def _load_result(path: Path, index: int, span: tuple[int, int], config: SketchCo
     check_resumable(path, json.loads(state["config"]), config.to_dict(),
                     may_change=RESUMABLE + ("clip_weights",),
                     also=" (they apply to the chunks still to run)")  # fmt: skip
-    return ChunkResult(index=index, start=span[0], stop=span[1], points=state["points"],
-                       widths=state["widths"], base_widths=state["base_widths"],
-                       colors=state["colors"], meta=json.loads(state["meta"]))  # fmt: skip
+    res = ChunkResult(index=index, start=span[0], stop=span[1], points=state["points"],
+                      widths=state["widths"], base_widths=state["base_widths"],
+                      colors=state["colors"], meta=json.loads(state["meta"]))  # fmt: skip
+    return res, state.get("input")  # what it was made from (None before fingerprints)
 
 
 def _check_plan(ckdir: Path, plan_doc: dict[str, Any]) -> None:
@@ -439,7 +446,9 @@ def _sketch_chunks(frames, sketcher, chunk_frames, overlap, stitch, anchor_weigh
         head = f"chunk {k + 1}/{len(plan)}: frames {start}-{stop - 1} of {T}"
         result_path = chunk_folder(ckdir, k) / _RESULT_FILE if ckdir is not None else None
         if resume and result_path is not None and result_path.is_file():
-            res = _load_result(result_path, k, (start, stop), config)
+            res, made_from = _load_result(result_path, k, (start, stop), config)
+            # the finished chunk must be of this clip: its frames are read again to tell
+            check_same_input(result_path, made_from, input_fingerprint(frames.read(start, stop)))
             say(f"{head}: finished earlier, loaded from {result_path}")
             results.append(res)
             tail = None
@@ -470,7 +479,8 @@ def _sketch_chunks(frames, sketcher, chunk_frames, overlap, stitch, anchor_weigh
                           widths=video.widths, base_widths=video.base_widths.to(video.widths),
                           colors=video.colors, meta=_summary(video))  # fmt: skip
         if result_path is not None and lead:
-            save_checkpoint(result_path, dict(res.state(), config=json.dumps(config.to_dict())))
+            save_checkpoint(result_path, dict(res.state(), config=json.dumps(config.to_dict()),
+                                              input=input_fingerprint(clip)))  # fmt: skip
         results.append(res)
         if k + 1 < len(plan):
             nxt = plan[k + 1][0]

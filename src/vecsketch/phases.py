@@ -71,7 +71,12 @@ def raise_on_every_rank(error: BaseException | None, group: Any, device: Any, wh
         if error is None and failed is not None:
             raise PeerError(f"{what} failed on rank {failed}: {message}")
     if error is not None:
-        raise error
+        try:
+            raise error
+        finally:
+            # no reference from this frame to the exception (whose traceback holds the
+            # frame): the cycle would keep the process group alive until a gc
+            error = None
 
 
 def _agree_on_failure(group: Any, device: torch.device, error: BaseException | None):
@@ -283,8 +288,11 @@ class PhaseRunner:
         elapsed, any_stop, any_failed = v.tolist()
         self.elapsed = elapsed
         if any_failed > 0:
-            raise_on_every_rank(failed, self.group, self.device,
-                                f"the callback after {self.desc} step {self.done}")
+            try:
+                raise_on_every_rank(failed, self.group, self.device,
+                                    f"the callback after {self.desc} step {self.done}")
+            finally:
+                failed = None  # see raise_on_every_rank
         return any_stop > 0
 
     def _close(self) -> None:

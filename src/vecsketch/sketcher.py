@@ -19,6 +19,7 @@ semantic, region, shape - are the same). See docs/architecture.md for who calls 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
@@ -31,6 +32,7 @@ from typing import Any
 
 import torch
 
+from vecsketch import losses
 from vecsketch._checks import describe
 from vecsketch.atlas import AtlasConfig, LayeredAtlas, fit_atlas
 from vecsketch.checkpoint import (
@@ -173,12 +175,10 @@ class VideoSketcher:
     def semantic_loss(self) -> SketchLoss:
         """The semantic term: the one given to the constructor, else built from the config."""
         if self._semantic is None:
-            from vecsketch.losses.semantic import semantic_loss
-
             options = dict(self.config.semantic_options)
             # The sketcher picks the frames of a step (frames_per_step): the loss uses them all.
             options.setdefault("frames_per_step", None)
-            self._semantic = semantic_loss(self.config.clip_weights, name=self.config.clip_model,
+            self._semantic = losses.semantic_loss(self.config.clip_weights, name=self.config.clip_model,
                                            device=torch.device(self.config.device),
                                            semantic_options=options)  # fmt: skip
         return self._semantic
@@ -261,58 +261,40 @@ class VideoSketcher:
         if not c.frame_wise:
             atlas = frozen(atlas) if atlas is not None else self.train_atlas(clip, run.folder, resume)
         timings["atlas_seconds"] = time.perf_counter() - t_start
-        t0 = time.perf_counter()
-        motion = self.motion_of(clip) if _needs_motion(c, clip) else None
-        timings["flow_seconds"] = time.perf_counter() - t0
-        g = torch.Generator().manual_seed(c.seed)  # the steps' draws (frames, seeds): checkpointed
-        state = run.state
-        if state is None:
-            t0 = time.perf_counter()
-            init = initial_strokes(c, clip.frames, masks=clip.masks, atlas=atlas, anchor=anchor,
-                                   motion=motion if c.track_init else None, progress=c.progress and run.lead,
-                                   generator=torch.Generator(device=run.device).manual_seed(c.seed))  # fmt: skip
-            state = run.new_state(_broadcast_strokes(init, run.group), g)
-            timings["init_seconds"] = time.perf_counter() - t0
-        g.set_state(state["rng"])
-        history = list(state["history"])
+        with _timed(timings, "flow_seconds"):
+            motion = self.motion_of(clip) if _needs_motion(c, clip) else None
+        if run.state is None:
+            with _timed(timings, "init_seconds"):
+                init = initial_strokes(c, clip.frames, masks=clip.masks, atlas=atlas, anchor=anchor,
+                                       motion=motion if c.track_init else None,
+                                       generator=torch.Generator(device=run.device).manual_seed(c.seed),
+                                       progress=c.progress and run.lead)  # fmt: skip
+                run.new_state(_broadcast_strokes(init, run.group))
         terms = self.loss_terms(clip, atlas, motion, anchor)
-        frame_terms, point_terms = route_terms(terms, available=dict(
-            atlas=atlas is not None, motion=motion is not None, masks=clip.masks is not None))  # fmt: skip
-        run.begin(state, terms)
-        points = state["points"].to(run.device, run.dtype).clone().requires_grad_(True)
-        widths = state["widths"].to(run.device, run.dtype)
-        colors = torch.zeros(c.num_strokes, 4, dtype=run.dtype, device=run.device)
-        colors[:, 3] = 1.0
-        opt = torch.optim.Adam([points], lr=c.lr)
-        if state.get("optimizer") is not None:
-            opt.load_state_dict(state["optimizer"])
+        frame_terms, point_terms = route_terms(terms, available=run.available(atlas, motion))
+        points, widths, colors, opt = run.begin(terms)
         targets = _targets(clip, c.mask_targets)
-        wants_reanchor = motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
-        contours = Contours.of(targets, clip.masks) if wants_reanchor or c.visibility else None
-        reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group) if wants_reanchor else None
+        reanchors = motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
+        contours = Contours.of(targets, clip.masks) if reanchors or c.visibility else None
+        reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group) if reanchors else None
         step = SketchStep(combined(frame_terms), combined(point_terms), targets, widths, colors,
                           c.frames_per_step, c.frames_per_chunk, clip.masks, run.group, atlas, motion)  # fmt: skip
         # Each phase continues from its own count of finished steps, so a resumed run may also
         # raise either budget.
         phases = [("main", c.steps, True), ("refine", c.refine_steps if point_terms else 0, False)]
-        with run.saving_on_interrupt(state) as flag:
+        with run.saving_on_interrupt() as flag:
             for phase, total, with_frames in phases:
-                run_sketch_phase(phase, step=step, points=points, optimizer=opt, generator=g,
-                                 total=total, config=c, state=state, history=history,
-                                 with_frames=with_frames, save=run.saver(state), reanchor=reanchor,
+                run_sketch_phase(phase, step=step, points=points, optimizer=opt, generator=run.generator,
+                                 total=total, config=c, state=run.state, history=run.history,
+                                 with_frames=with_frames, save=run.saver(), reanchor=reanchor,
                                  callback=callback, timings=timings, lead=run.lead, flag=flag)  # fmt: skip
-        run.save(state)
+        run.save()
         shown = widths
         if c.visibility:
             shown = widths * stroke_visibility(points.detach(), contours.distance,
                                                threshold=c.visibility_threshold)  # fmt: skip
         timings["total_seconds"] = time.perf_counter() - t_start
-        meta = dict(config=c.to_dict(), history=history, timings=timings, source=clip.source,
-                    losses=state["losses"], reanchored=[] if reanchor is None else reanchor.log,
-                    semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
-        video = SketchVideo(points.detach().cpu(), shown.cpu(), colors.cpu(), clip.height,
-                            clip.width, float(clip.fps), meta, atlas=atlas, motion=motion,
-                            base_widths=widths.detach().cpu())  # fmt: skip
+        video = run.result(points, shown, widths, colors, atlas, motion, reanchor, timings)
         self._last = weakref.ref(video)
         return video
 
@@ -388,6 +370,8 @@ class _Run:
     dtype: torch.dtype
     folder: Path | None
     state: dict | None = None
+    generator: torch.Generator | None = None
+    history: list | None = None
 
     @property
     def lead(self) -> bool:
@@ -422,39 +406,68 @@ class _Run:
             )
         return state
 
-    def new_state(self, init: InitialStrokes, g: torch.Generator) -> dict:
+    def new_state(self, init: InitialStrokes) -> None:
+        """The checkpointable state of a fresh run, from its initial strokes."""
         T, _, H, W = self.clip.frames.shape
-        state = dict(config=self.config.to_dict(), shape=[T, H, W], done={"main": 0, "refine": 0},
-                     world_size=self.world, points=init.points.cpu(), widths=init.widths.cpu(),
-                     optimizer=None, rng=g.get_state(), history=[],
-                     input=input_fingerprint(self.clip))  # fmt: skip
+        g = torch.Generator().manual_seed(self.config.seed)
+        self.state = dict(config=self.config.to_dict(), shape=[T, H, W], done={"main": 0, "refine": 0},
+                          world_size=self.world, points=init.points.cpu(), widths=init.widths.cpu(),
+                          optimizer=None, rng=g.get_state(), history=[],
+                          input=input_fingerprint(self.clip))  # fmt: skip
         if init.source is not None:
-            state["source_points"], state["source_frames"] = (init.source[0].cpu(),
-                                                              init.source[1].cpu())  # fmt: skip
-        return state
+            self.state["source_points"] = init.source[0].cpu()
+            self.state["source_frames"] = init.source[1].cpu()
 
-    def begin(self, state: dict, terms: dict) -> None:
-        """Record the terms that run, and write the first checkpoint of a fresh run."""
+    def available(self, atlas, motion) -> dict[str, bool]:
+        """What this run can supply to a loss beyond the always-there fields."""
+        return dict(atlas=atlas is not None, motion=motion is not None,
+                    masks=self.clip.masks is not None)  # fmt: skip
+
+    def begin(self, terms: dict):
+        """Record the terms that run and write a fresh run's first checkpoint; the steps'
+        generator, the loss history, and the parameter with its optimiser, widths and colours."""
+        state, c = self.state, self.config
         state["losses"] = {name: dict(loss=type(loss).__qualname__, weight=w)
                            for name, (loss, w) in terms.items()}  # fmt: skip
         if self.lead and self.path is not None and not self.path.is_file():
             save_checkpoint(self.path, state)
+        # one generator for every draw of the steps (frames, per-image seeds), checkpointed
+        self.generator = torch.Generator()
+        self.generator.set_state(state["rng"])
+        self.history = list(state["history"])
+        points = state["points"].to(self.device, self.dtype).clone().requires_grad_(True)
+        widths = state["widths"].to(self.device, self.dtype)
+        colors = torch.zeros(c.num_strokes, 4, dtype=self.dtype, device=self.device)
+        colors[:, 3] = 1.0
+        opt = torch.optim.Adam([points], lr=c.lr)
+        if state.get("optimizer") is not None:
+            opt.load_state_dict(state["optimizer"])
+        return points, widths, colors, opt
 
-    def save(self, state: dict) -> None:
+    def save(self) -> None:
         if self.lead and self.path is not None:
-            save_checkpoint(self.path, state)
+            save_checkpoint(self.path, self.state)
 
-    def saver(self, state: dict):
-        return None if self.path is None or not self.lead else (lambda reason: self.save(state))
+    def saver(self):
+        return None if self.path is None or not self.lead else (lambda reason: self.save())
 
-    def saving_on_interrupt(self, state: dict):
+    def saving_on_interrupt(self):
         """``with``: an :class:`InterruptFlag` for the phases; a stop between them saves too."""
-        return _SavingFlag(self, state)
+        return _SavingFlag(self)
+
+    def result(self, points, shown, widths, colors, atlas, motion, reanchor, timings) -> SketchVideo:
+        c, clip, state = self.config, self.clip, self.state
+        meta = dict(config=c.to_dict(), history=self.history, timings=timings, source=clip.source,
+                    losses=state["losses"], reanchored=[] if reanchor is None else reanchor.log,
+                    semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
+        return SketchVideo(points.detach().cpu(), shown.cpu(), colors.cpu(), clip.height,
+                           clip.width, float(clip.fps), meta, atlas=atlas, motion=motion,
+                           base_widths=widths.detach().cpu())  # fmt: skip
 
 
 class _SavingFlag:
-    def __init__(self, run: _Run, state: dict) -> None:
-        self.run, self.state, self.flag = run, state, InterruptFlag()
+    def __init__(self, run: _Run) -> None:
+        self.run, self.flag = run, InterruptFlag()
 
     def __enter__(self) -> InterruptFlag:
         return self.flag.__enter__()
@@ -463,7 +476,7 @@ class _SavingFlag:
         self.flag.__exit__(kind, exc, tb)
         if kind is KeyboardInterrupt:
             # state holds the last finished step (see optimize.snapshot): save exactly that
-            self.run.save(self.state)
+            self.run.save()
 
 
 def frozen(atlas):
@@ -497,6 +510,13 @@ def clip_motion(clip: Clip, method: str = "dis", *, device=None, dtype=None):
         forward_valid=m.forward_valid.to(device),
         masks=None if m.masks is None else m.masks.to(device),
     )
+
+
+@contextlib.contextmanager
+def _timed(timings: dict, key: str):
+    t0 = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - t0
 
 
 def _needs_motion(c: SketchConfig, clip: Clip) -> bool:

@@ -8,7 +8,14 @@ Typical use (``frames`` (T, 3, H, W) in [0, 1], ``atlas`` a trained, frozen Laye
     widths = stroke_widths(points, 1.5)          # (T, N)
 """
 
-from vecsketch.init.reanchor import reanchor_strokes, stroke_usefulness, uncovered_contours
+from vecsketch.init.initial import InitialStrokes, initial_strokes, new_stroke_length
+from vecsketch.init.reanchor import (
+    Contours,
+    ReanchorPolicy,
+    reanchor_strokes,
+    stroke_usefulness,
+    uncovered_contours,
+)
 from vecsketch.init.saliency import clip_saliency, fallback_saliency
 from vecsketch.init.sampling import sample_points, sampling_probabilities
 from vecsketch.init.strokes import (
@@ -41,6 +48,11 @@ __all__ = [
     "framewise_init",
     "track_strokes",
     "reanchor_strokes",
+    "ReanchorPolicy",
+    "Contours",
+    "initial_strokes",
+    "InitialStrokes",
+    "new_stroke_length",
     "stroke_usefulness",
     "uncovered_contours",
     "warmup",

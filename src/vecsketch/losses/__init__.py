@@ -26,10 +26,16 @@ from vecsketch.losses.augment import (
 from vecsketch.losses.base import CombinedLoss, LossContext, SketchLoss
 from vecsketch.losses.chunked import StepResult, backward_step, frame_chunks
 from vecsketch.losses.motion import MotionConsistencyLoss
-from vecsketch.losses.region import ObjectRegionLoss, distance_to_region, region_from_alpha
+from vecsketch.losses.region import (
+    ObjectRegionLoss,
+    distance_to_region,
+    object_region,
+    region_from_alpha,
+)
 from vecsketch.losses.semantic import SemanticLoss, clip_normalize, semantic_loss
 from vecsketch.losses.shape import StrokeShapeLoss
 from vecsketch.losses.structure import EdgeStructureLoss, edge_map, ink_map
+from vecsketch.losses.terms import check_requires, loss_terms, route_terms, semantic_weight
 
 __all__ = [
     "LossContext",
@@ -51,6 +57,11 @@ __all__ = [
     "ObjectRegionLoss",
     "distance_to_region",
     "region_from_alpha",
+    "object_region",
+    "loss_terms",
+    "route_terms",
+    "check_requires",
+    "semantic_weight",
     "StrokeShapeLoss",
     "AnchorLoss",
     "AugmentParams",
