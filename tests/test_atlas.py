@@ -28,8 +28,8 @@ from vecsketch.video import Clip
 # Small, fast settings for unit tests (the benchmark runs the real budgets).
 TINY = dict(
     samples=1024,
-    colour_grid_finest=128,
-    colour_grid_levels=4,
+    color_grid_finest=128,
+    color_grid_levels=4,
     alpha_grid_finest=32,
     alpha_grid_levels=3,
     mapping_grid_finest=16,
@@ -164,7 +164,7 @@ def test_map_foreground_gradient_matches_finite_differences(preset):
         mapping_fg_layers=3,
         mapping_bg_layers=2,
         alpha_hidden=16,
-        colour_hidden=16,
+        color_hidden=16,
     )
     atlas = _randomise(LayeredAtlas(cfg, 24, 32, 5).double())
     g = torch.Generator().manual_seed(2)

@@ -23,7 +23,7 @@ from vecsketch.atlas import AtlasConfig, LayeredAtlas
 from vecsketch.export import previews
 from vecsketch.video import Clip, load_clip, write_image, write_video
 
-TINY_ATLAS = dict(samples=64, colour_grid_finest=16, colour_grid_levels=2, alpha_grid_finest=8,
+TINY_ATLAS = dict(samples=64, color_grid_finest=16, color_grid_levels=2, alpha_grid_finest=8,
                   alpha_grid_levels=2, mapping_grid_finest=8, mapping_grid_levels=2)  # fmt: skip
 
 

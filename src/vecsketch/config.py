@@ -3,25 +3,35 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-
-from vecsketch._checks import describe, require_positive_int
+from vecsketch._checks import (
+    describe,
+    require_bool,
+    require_choice,
+    require_device,
+    require_number,
+    require_path_or_none,
+    require_positive_int,
+)
 
 __all__ = ["SketchConfig"]
 
 _DTYPES = ("float32", "float64")
+#: The fields that are True or False (anything else, "no" included, is refused).
+_FLAGS = ("width_rule", "track_init", "visibility", "frame_wise", "mask_targets", "progress")
 
 
 @dataclass
 class SketchConfig:
     """Every setting of :class:`VideoSketcher` (plain values: it is saved in checkpoints).
 
-    These are the defaults of the library and of the ``vecsketch`` command alike.
+    These are the defaults of the library and of the ``vecsketch`` command alike. Every field
+    is checked at construction (so also by :meth:`replace` and :meth:`from_dict`) against the
+    ranges listed under "Types and ranges" below: a wrong value raises one ``TypeError`` (wrong
+    type) or ``ValueError`` (out of range) naming the field.
 
     Strokes and optimisation:
         num_strokes: N strokes per frame (the same index is the same stroke in every frame).
@@ -96,9 +106,33 @@ class SketchConfig:
         atlas_seconds: optional time budget as well (whichever ends first; a time limit makes
             the result depend on the machine's speed).
     Run:
-        seed, device ("cpu" | "cuda"), dtype ("float32" | "float64"),
-        checkpoint_every: steps between checkpoints (with a checkpoint folder),
+        seed: seed of every random choice of the run.
+        device: where the run computes: "cpu", "cuda", "cuda:N" or "mps", one that exists on
+            this machine (a ``torch.device`` is kept as its string).
+        dtype: "float32" | "float64".
+        checkpoint_every: steps between checkpoints (with a checkpoint folder).
         progress: tqdm bars.
+
+    Types and ranges (ints: Python or NumPy ints; numbers: ints or finite floats, never bool;
+    NumPy scalars are stored as Python numbers):
+        - ints >= 1: ``num_strokes``, ``checkpoint_every``; ints >= 1 or None:
+          ``frames_per_step``, ``frames_per_chunk``, ``atlas_steps``.
+        - ints >= 0: ``steps``, ``refine_steps``, ``warmup_steps``, ``reanchor_every``.
+        - ``seed``: an int in [0, 2**63).
+        - numbers > 0: ``width``, ``gamma``, ``lr``, ``stroke_length``, ``init_step``,
+          ``temperature``, ``max_length_factor``; ``atlas_seconds`` > 0 or None (with
+          ``atlas_steps`` None, it must be given).
+        - numbers in (0, 1]: ``lr_final``; in [0, 1]: ``reanchor_until``, ``reanchor_fraction``.
+        - numbers >= 0: ``w_consistency``, ``w_motion``, ``w_region``, ``w_shape``,
+          ``region_margin``, ``visibility_threshold``; ``w_semantic`` >= 0 or None.
+        - flags, ``True`` or ``False`` only (``"no"``, ``0``, ``2`` are refused): ``width_rule``,
+          ``track_init``, ``visibility``, ``frame_wise``, ``mask_targets``, ``progress``.
+        - choices: ``width_method`` "paper" | "reference"; ``init`` "contours" | "paper";
+          ``flow_method`` "dis" | "farneback"; ``atlas_preset`` "default" | "nla"; ``dtype``
+          "float32" | "float64"; ``clip_model`` one of :data:`vecsketch.clip.MODEL_NAMES`
+          ("RN50", "RN101", "ViT-B/32", "ViT-B/16").
+        - ``clip_weights``: a path (str or ``os.PathLike``, stored as a str) or None;
+          ``semantic_options``: a dict; ``device``: see above.
     """
 
     num_strokes: int = 64
@@ -146,65 +180,81 @@ class SketchConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        # Every field is checked here, at construction, so that a wrong value is one line naming
+        # it rather than a failure deep inside torch at fit (or, for a flag, silently "yes").
         for name in ("num_strokes", "checkpoint_every"):
-            require_positive_int(name, getattr(self, name))
+            setattr(self, name, require_positive_int(name, getattr(self, name)))
         for name in ("steps", "refine_steps", "warmup_steps", "reanchor_every"):
-            require_positive_int(name, getattr(self, name), minimum=0)
+            setattr(self, name, require_positive_int(name, getattr(self, name), minimum=0))
         for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
             if getattr(self, name) is not None:
-                require_positive_int(name, getattr(self, name))
-        for name in ("width", "lr", "lr_final", "gamma", "init_step", "temperature", "stroke_length",
+                setattr(self, name, require_positive_int(name, getattr(self, name)))
+        for name in ("width", "lr", "gamma", "init_step", "temperature", "stroke_length",
                      "max_length_factor"):  # fmt: skip
-            _require_number(name, getattr(self, name), positive=True)
+            setattr(self, name, _require_number(name, getattr(self, name), positive=True))
         for name in ("w_consistency", "w_motion", "w_region", "w_shape", "region_margin",
                      "visibility_threshold"):  # fmt: skip
-            _require_number(name, getattr(self, name), positive=False)
-        if self.w_semantic is not None:
-            _require_number("w_semantic", self.w_semantic, positive=False)
-        if self.width_method not in ("paper", "reference"):
-            raise ValueError(
-                f"width_method must be 'paper' or 'reference', got {self.width_method!r}"
-            )
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
-        if self.atlas_preset not in ("default", "nla"):
-            raise ValueError(f"atlas_preset must be 'default' or 'nla', got {self.atlas_preset!r}")
+            setattr(self, name, _require_number(name, getattr(self, name), positive=False))
+        self.w_semantic = require_number("w_semantic", self.w_semantic, minimum=0, allow_none=True)
+        self.lr_final = require_number("lr_final", self.lr_final, minimum=0, maximum=1,
+                                       exclusive_min=True)  # fmt: skip
         for name in ("reanchor_until", "reanchor_fraction"):
-            v = getattr(self, name)
-            _require_number(name, v, positive=False)
-            if v > 1:
-                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
-        if self.lr_final > 1:
-            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final!r}")
-        if self.init not in ("contours", "paper"):
-            raise ValueError(f"init must be 'contours' or 'paper', got {self.init!r}")
-        if self.flow_method not in ("dis", "farneback"):
-            raise ValueError(f"flow_method must be 'dis' or 'farneback', got {self.flow_method!r}")
-        if self.atlas_seconds is not None:
-            _require_number("atlas_seconds", self.atlas_seconds, positive=True)
+            setattr(self, name, require_number(name, getattr(self, name), minimum=0, maximum=1))
+        self.atlas_seconds = require_number(
+            "atlas_seconds", self.atlas_seconds, minimum=0, exclusive_min=True, allow_none=True
+        )
         if self.atlas_steps is None and self.atlas_seconds is None:
             raise ValueError("give the atlas a budget: atlas_steps, atlas_seconds or both")
+        self.seed = require_number("seed", self.seed, minimum=0, maximum=2**63,
+                                   exclusive_max=True, integer=True)  # fmt: skip
+        for name in _FLAGS:
+            setattr(self, name, require_bool(name, getattr(self, name)))
+        require_choice("width_method", self.width_method, ("paper", "reference"))
+        require_choice("init", self.init, ("contours", "paper"))
+        require_choice("flow_method", self.flow_method, ("dis", "farneback"))
+        require_choice("atlas_preset", self.atlas_preset, ("default", "nla"))
+        require_choice("dtype", self.dtype, _DTYPES)
+        # vecsketch.clip is imported here, not at the top: `import vecsketch` stays light (the
+        # towers load only when a config is made), and vecsketch.clip imports nothing of ours.
+        from vecsketch.clip.loading import MODEL_NAMES
+
+        require_choice("clip_model", self.clip_model, MODEL_NAMES)
+        self.clip_weights = require_path_or_none("clip_weights", self.clip_weights)
         if not isinstance(self.semantic_options, dict):
             raise TypeError(
                 f"semantic_options must be a dict, got {describe(self.semantic_options)}"
             )
-        try:
-            torch.device(self.device)
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(
-                f"device must be a torch device string like 'cpu' or 'cuda', got {self.device!r}"
-            ) from exc
+        self.device = require_device("device", self.device)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> SketchConfig:
+    def from_dict(cls, d: Mapping[str, Any], **overrides: Any) -> SketchConfig:
+        """The config of :meth:`to_dict` (as saved in checkpoints and ``meta.json``), checked.
+
+        Args:
+            d: field -> value; fields it lacks take their defaults (a config saved by an
+                older version), fields it has that SketchConfig lacks are refused.
+            overrides: fields to use instead of ``d``'s, e.g. ``device="cpu"`` to read here a
+                config saved on a machine with a GPU (its device must exist on this one).
+        """
+        if not isinstance(d, Mapping):
+            raise TypeError(f"d must be a mapping of SketchConfig fields, got {describe(d)}")
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
+        unknown = sorted((set(d) | set(overrides)) - known)
         if unknown:
             raise ValueError(f"unknown SketchConfig fields {unknown}")
-        return cls(**dict(d))
+        values = {**dict(d), **overrides}
+        if "device" not in overrides and "device" in values:
+            try:
+                require_device("device", values["device"])
+            except ValueError as exc:
+                raise ValueError(
+                    f"{exc} (a config saved on another machine: "
+                    "SketchConfig.from_dict(d, device='cpu') reads it for this one)"
+                ) from None
+        return cls(**values)
 
     @classmethod
     def paper(cls, **overrides: Any) -> SketchConfig:
@@ -239,8 +289,7 @@ class SketchConfig:
         return dataclasses.replace(self, **changes)
 
 
-def _require_number(name: str, v: object, *, positive: bool) -> None:
-    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-    if not ok or (v <= 0 if positive else v < 0):
-        want = "a positive number" if positive else "a number >= 0"
-        raise ValueError(f"{name} must be {want}, got {v!r}")
+def _require_number(name: str, v: object, *, positive: bool) -> float | int:
+    """A number > 0 (``positive``) or >= 0: :func:`vecsketch._checks.require_number`, kept under
+    this name for the sketcher's own checks."""
+    return require_number(name, v, minimum=0, exclusive_min=positive)

@@ -5,8 +5,12 @@ frame lies in the foreground atlas. Coordinates: :mod:`vecsketch.atlas.coords`; 
 presets: ``docs/atlas.md``.
 """
 
+import importlib as _importlib
+import warnings as _warnings
+from typing import Any as _Any
+
 from vecsketch.atlas.alpha import AlphaNetwork
-from vecsketch.atlas.colour import AtlasColor
+from vecsketch.atlas.color import AtlasColor
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.encoding import GridEncoding, PositionalEncoding
 from vecsketch.atlas.export import atlas_coverage, atlas_texture, export_atlas
@@ -41,3 +45,16 @@ __all__ = [
     "mask_iou",
     "psnr",
 ]
+
+
+def __getattr__(name: str) -> _Any:
+    # vecsketch.atlas.colour was renamed vecsketch.atlas.color (US spelling); the old module
+    # stays importable as a deprecated alias.
+    if name == "colour":
+        _warnings.warn(
+            "vecsketch.atlas.colour is deprecated; use vecsketch.atlas.color",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return _importlib.import_module("vecsketch.atlas.colour")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,60 +1,36 @@
-"""The atlas colour network: atlas point (u, v) -> RGB, one texture per layer."""
+"""Deprecated: the atlas color network is :mod:`vecsketch.atlas.color` (US spelling).
+
+Importing this module stays silent (so that walking the package warns nobody); each name read
+from it warns with a DeprecationWarning naming the new one.
+"""
 
 from __future__ import annotations
 
-import torch
-from torch import nn
+import warnings
+from typing import Any
 
-from vecsketch.atlas.encoding import GridEncoding, PositionalEncoding, level_resolutions
-from vecsketch.atlas.mlp import MLP
+from vecsketch.atlas import color as _color
 
-COLOUR_KINDS = ("grid", "mlp")
-FOREGROUND, BACKGROUND = 0, 1
+# old name here -> name in vecsketch.atlas.color
+_MOVED = {
+    "AtlasColor": "AtlasColor",
+    "BACKGROUND": "BACKGROUND",
+    "FOREGROUND": "FOREGROUND",
+    "COLOUR_KINDS": "COLOR_KINDS",
+}
 
 
-class AtlasColor(nn.Module):
-    """Atlas (u, v) (N, 2) in [-1, 1]^2 of layer 0 (foreground) or 1 (background) -> RGB (N, 3).
+def __getattr__(name: str) -> Any:
+    if name in _MOVED:
+        new = _MOVED[name]
+        warnings.warn(
+            f"vecsketch.atlas.colour.{name} is deprecated; use vecsketch.atlas.color.{new}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(_color, new)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-    - ``"mlp"`` (NLA): one MLP for both layers, the foreground atlas read at (u, v)/2 + 1/2 and
-      the background at (u, v)/2 - 1/2 (disjoint quarters of one domain), positional encoding
-      with ``pe_frequencies`` frequencies, skip connections, tanh output mapped to (0, 1).
-    - ``"grid"`` (CPU default): per layer, a multiresolution grid over [-1, 1]^2 whose summed
-      values are the colour (0.5 + sum: a texture pyramid, no decoder). Colours are not clamped
-      while training (clamping would stop gradients); :meth:`LayeredAtlas.reconstruct` clamps.
-    """
 
-    def __init__(
-        self,
-        *,
-        kind: str = "grid",
-        hidden: int = 256,
-        layers: int = 8,
-        pe_frequencies: int = 10,
-        skips: tuple[int, ...] = (4, 7),
-        grid_coarsest: int = 16,
-        grid_finest: int = 512,
-        grid_levels: int = 6,
-    ) -> None:
-        super().__init__()
-        if kind not in COLOUR_KINDS:
-            raise ValueError(f"atlas colour kind must be one of {COLOUR_KINDS}, got {kind!r}")
-        self.kind = kind
-        if kind == "mlp":
-            self.encoding = PositionalEncoding(2, pe_frequencies)
-            self.mlp = MLP(self.encoding.out_dim, 3, hidden, layers, skips)
-        else:
-            res = [
-                (n + 1, n + 1) for n in level_resolutions(grid_coarsest, grid_finest, grid_levels)
-            ]
-            self.textures = nn.ModuleList(
-                GridEncoding(res, 3, (1.0, 1.0), reduce="sum") for _ in range(2)
-            )
-
-    def forward(self, uv: torch.Tensor, layer: int) -> torch.Tensor:
-        if layer not in (FOREGROUND, BACKGROUND):
-            raise ValueError(f"layer must be 0 (foreground) or 1 (background), got {layer!r}")
-        if self.kind == "mlp":
-            shift = 0.5 if layer == FOREGROUND else -0.5
-            h = self.encoding(uv * 0.5 + shift)
-            return 0.5 * (torch.tanh(self.mlp(h)) + 1.0)
-        return 0.5 + self.textures[layer](uv)
+def __dir__() -> list[str]:
+    return sorted(_MOVED)

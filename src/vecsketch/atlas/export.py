@@ -43,7 +43,7 @@ def atlas_texture(
     c = (torch.arange(resolution, dtype=p.dtype, device=p.device) + 0.5) * (2.0 / resolution) - 1
     v, u = torch.meshgrid(c, c, indexing="ij")
     uv = torch.stack((u, v), -1).reshape(-1, 2)
-    rgb = torch.cat([atlas.atlas_colour(ch, layer) for ch in uv.split(65536)])
+    rgb = torch.cat([atlas.atlas_color(ch, layer) for ch in uv.split(65536)])
     return rgb.t().reshape(3, resolution, resolution).clamp(0, 1)
 
 

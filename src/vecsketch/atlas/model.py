@@ -1,10 +1,10 @@
-"""The layered neural atlas: two mappings, an alpha network and the atlas colours.
+"""The layered neural atlas: two mappings, an alpha network and the atlas colors.
 
 For a video point p = (x, y, t) the reconstruction is
 
     C(p) = alpha(p) A(M_f(p), fg) + (1 - alpha(p)) A(M_b(p), bg),
 
-where M_f / M_b map p to the foreground / background atlas, A gives the atlas colour and alpha is
+where M_f / M_b map p to the foreground / background atlas, A gives the atlas color and alpha is
 the foreground opacity. Coordinates are normalised as documented in
 :mod:`vecsketch.atlas.coords`; the public methods take pixels of the training clip.
 """
@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ from torch import nn
 
 from vecsketch._checks import describe, require_finite, require_float, require_tensor
 from vecsketch.atlas.alpha import AlphaNetwork
-from vecsketch.atlas.colour import BACKGROUND, FOREGROUND, AtlasColor
+from vecsketch.atlas.color import BACKGROUND, FOREGROUND, AtlasColor
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.coords import Normalizer
 from vecsketch.atlas.export import export_atlas
@@ -40,17 +42,43 @@ _CHUNK = 65536  # points per forward pass when rendering whole frames
 
 
 def resolved_grid_sizes(config: AtlasConfig, height: int, width: int) -> tuple[int, int]:
-    """Finest alpha and colour grid sizes (cells), filling in the automatic (None) ones.
+    """Finest alpha and color grid sizes (cells), filling in the automatic (None) ones.
 
     Alpha: about 2 px cells along the long side L (at most 256 cells); a logit that is linear in
-    a cell still places the edge with sub-cell precision. Colour: the power of two nearest to
+    a cell still places the edge with sub-cell precision. Color: the power of two nearest to
     3 L cells across the atlas domain (at most 1024), i.e. 1.7-3.4 texels per frame pixel at the
     initial scale; a texture finer than the frames measurably sharpens the correspondence.
     """
     long_side = max(height, width)
     alpha = config.alpha_grid_finest or min(256, math.ceil(long_side / 2))
-    colour = config.colour_grid_finest or min(1024, 2 ** round(math.log2(3 * long_side)))
-    return int(alpha), int(colour)
+    color = config.color_grid_finest or min(1024, 2 ** round(math.log2(3 * long_side)))
+    return int(alpha), int(color)
+
+
+def upgrade_state_dict(state_dict: Mapping[str, Any]) -> dict[str, Any]:
+    """A :class:`LayeredAtlas` state_dict with the keys of older versions renamed: the color
+    network was ``colour`` (``colour.textures.0...`` -> ``color.textures.0...``)."""
+    out = {}
+    for k, v in state_dict.items():
+        new = "color." + k[len("colour.") :] if k.startswith("colour.") else k
+        if new in out:
+            raise ValueError(f"the atlas weights hold both {k!r} and {new!r}")
+        out[new] = v
+    return out
+
+
+class _Counts(dict):
+    """The dict of :meth:`LayeredAtlas.num_parameters`: its old key ``"colour"`` still reads."""
+
+    def __missing__(self, key: str) -> int:
+        if key == "colour":
+            warnings.warn(
+                "num_parameters()['colour'] is deprecated; use num_parameters()['color']",
+                DeprecationWarning,
+                2,
+            )
+            return self["color"]
+        raise KeyError(key)
 
 
 class LayeredAtlas(nn.Module):
@@ -58,7 +86,10 @@ class LayeredAtlas(nn.Module):
 
     Build it with :func:`vecsketch.atlas.fit_atlas` (training) or :meth:`load`. Submodules:
     ``mapping_fg`` (M_f) and ``mapping_bg`` (M_b) (:class:`AtlasMapping`), ``alpha_net``
-    (:class:`AlphaNetwork`) and ``colour`` (:class:`AtlasColor`).
+    (:class:`AlphaNetwork`) and ``color`` (:class:`AtlasColor`; ``colour`` is its deprecated
+    name).
+
+    Atlases saved before the US spelling (weights under ``colour.``) load as they are.
     """
 
     def __init__(self, config: AtlasConfig, height: int, width: int, num_frames: int) -> None:
@@ -86,7 +117,7 @@ class LayeredAtlas(nn.Module):
             layers=c.mapping_bg_layers,
             **grid,
         )
-        alpha_finest, colour_finest = resolved_grid_sizes(c, height, width)
+        alpha_finest, color_finest = resolved_grid_sizes(c, height, width)
         self.alpha_net = AlphaNetwork(
             self.norm,
             kind=c.alpha_kind,
@@ -98,15 +129,15 @@ class LayeredAtlas(nn.Module):
             grid_levels=c.alpha_grid_levels,
             time_nodes=c.alpha_time_nodes,
         )
-        self.colour = AtlasColor(
-            kind=c.colour_kind,
-            hidden=c.colour_hidden,
-            layers=c.colour_layers,
-            pe_frequencies=c.colour_pe_frequencies,
-            skips=c.colour_skips,
-            grid_coarsest=c.colour_grid_coarsest,
-            grid_finest=colour_finest,
-            grid_levels=c.colour_grid_levels,
+        self.color = AtlasColor(
+            kind=c.color_kind,
+            hidden=c.color_hidden,
+            layers=c.color_layers,
+            pe_frequencies=c.color_pe_frequencies,
+            skips=c.color_skips,
+            grid_coarsest=c.color_grid_coarsest,
+            grid_finest=color_finest,
+            grid_levels=c.color_grid_levels,
         )
         self.info: dict[str, Any] = {}  # training record filled by fit_atlas
 
@@ -124,16 +155,25 @@ class LayeredAtlas(nn.Module):
         return self.norm.num_frames
 
     def num_parameters(self) -> dict[str, int]:
-        """Parameter count per part and in total."""
+        """Parameter count per part (``mapping_fg``, ``mapping_bg``, ``alpha``, ``color``) and in
+        total (``total``); ``["colour"]`` still reads the color part, with a DeprecationWarning."""
         parts = {
             "mapping_fg": self.mapping_fg,
             "mapping_bg": self.mapping_bg,
             "alpha": self.alpha_net,
-            "colour": self.colour,
+            "color": self.color,
         }
-        out = {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
+        out = _Counts({k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()})
         out["total"] = sum(out.values())
         return out
+
+    def load_state_dict(
+        self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False
+    ):
+        """:meth:`torch.nn.Module.load_state_dict`, also for weights saved before the color
+        network was renamed (keys ``colour.*`` are read as ``color.*``; the numbers are the
+        same)."""
+        return super().load_state_dict(upgrade_state_dict(state_dict), strict=strict, assign=assign)
 
     def _param(self) -> torch.Tensor:
         return next(self.parameters())
@@ -205,8 +245,25 @@ class LayeredAtlas(nn.Module):
         xyt, lead = self._points(xy, t)
         return self.alpha_net(xyt).reshape(lead).to(xy.dtype)
 
+    @property
+    def colour(self) -> AtlasColor:
+        """Deprecated name of :attr:`color`."""
+        warnings.warn(
+            "LayeredAtlas.colour is deprecated; use LayeredAtlas.color", DeprecationWarning, 2
+        )
+        return self.color
+
     def atlas_colour(self, uv: torch.Tensor, layer: str = "foreground") -> torch.Tensor:
-        """Atlas colour (..., 3) (unclamped) at atlas points uv (..., 2) of ``layer``."""
+        """Deprecated name of :meth:`atlas_color`."""
+        warnings.warn(
+            "LayeredAtlas.atlas_colour is deprecated; use LayeredAtlas.atlas_color",
+            DeprecationWarning,
+            2,
+        )
+        return self.atlas_color(uv, layer)
+
+    def atlas_color(self, uv: torch.Tensor, layer: str = "foreground") -> torch.Tensor:
+        """Atlas color (..., 3) (unclamped) at atlas points uv (..., 2) of ``layer``."""
         require_float("uv", require_tensor("uv", uv))
         if uv.shape[-1] != 2:
             raise ValueError(f"uv must have shape (..., 2), got {describe(uv)}")
@@ -214,7 +271,7 @@ class LayeredAtlas(nn.Module):
             raise ValueError(f"layer must be 'foreground' or 'background', got {layer!r}")
         idx = FOREGROUND if layer == "foreground" else BACKGROUND
         p = self._param()
-        out = self.colour(uv.reshape(-1, 2).to(p.dtype), idx)
+        out = self.color(uv.reshape(-1, 2).to(p.dtype), idx)
         return out.reshape(*uv.shape[:-1], 3).to(uv.dtype)
 
     def composite(self, xyt: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -223,8 +280,8 @@ class LayeredAtlas(nn.Module):
         uv_f = self.mapping_fg(xyt)
         uv_b = self.mapping_bg(xyt)
         alpha = self.alpha_net(xyt)
-        rgb_f = self.colour(uv_f, FOREGROUND)
-        rgb_b = self.colour(uv_b, BACKGROUND)
+        rgb_f = self.color(uv_f, FOREGROUND)
+        rgb_b = self.color(uv_b, BACKGROUND)
         rgb = alpha * rgb_f + (1 - alpha) * rgb_b
         return dict(uv_f=uv_f, uv_b=uv_b, alpha=alpha, rgb_f=rgb_f, rgb_b=rgb_b, rgb=rgb)
 
@@ -243,7 +300,7 @@ class LayeredAtlas(nn.Module):
     @torch.no_grad()
     def render(self, t: int) -> dict[str, torch.Tensor]:
         """Frame t of the training clip: dict of ``rgb`` (3, H, W) clamped to [0, 1], ``alpha``
-        (1, H, W), ``rgb_f``/``rgb_b`` (3, H, W) layer colours, ``uv_f``/``uv_b`` (2, H, W)."""
+        (1, H, W), ``rgb_f``/``rgb_b`` (3, H, W) layer colors, ``uv_f``/``uv_b`` (2, H, W)."""
         xyt = self._frame_xyt(t)
         parts: dict[str, list[torch.Tensor]] = {}
         for chunk in xyt.split(_CHUNK):

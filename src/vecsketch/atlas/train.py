@@ -21,9 +21,9 @@ from typing import Any
 
 import torch
 
-from vecsketch._checks import require_positive_int
+from vecsketch._checks import require_number, require_positive_int
 from vecsketch.atlas import losses as L
-from vecsketch.atlas.colour import BACKGROUND, FOREGROUND
+from vecsketch.atlas.color import BACKGROUND, FOREGROUND
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.model import LayeredAtlas
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
@@ -109,9 +109,7 @@ def _make_optimizer(atlas: LayeredAtlas, cfg: AtlasConfig) -> torch.optim.Adam:
     groups.append(
         {"params": list(atlas.alpha_net.parameters()), "lr": cfg.lr_alpha, "name": "alpha"}
     )
-    groups.append(
-        {"params": list(atlas.colour.parameters()), "lr": cfg.lr_colour, "name": "colour"}
-    )
+    groups.append({"params": list(atlas.color.parameters()), "lr": cfg.lr_color, "name": "color"})
     for g in groups:
         g["base_lr"] = g["lr"]
     kwargs: dict[str, Any] = {}
@@ -242,8 +240,8 @@ class _Trainer:
         n_alpha = m + (n if use_flow else 0)
         alpha_all = atlas.alpha_net(xyt[:n_alpha])
         alpha = alpha_all[:m]
-        rgb_f = atlas.colour(uv_f[:m], FOREGROUND)
-        rgb_b = atlas.colour(uv_b[:m], BACKGROUND)
+        rgb_f = atlas.color(uv_f[:m], FOREGROUND)
+        rgb_b = atlas.color(uv_b[:m], BACKGROUND)
         rgb = alpha * rgb_f + (1 - alpha) * rgb_b
         target = d.rgb[patch.reshape(-1)]
         out: dict[str, torch.Tensor] = {}
@@ -414,8 +412,7 @@ def fit_atlas(
     if steps is not None:
         cfg = cfg.replace(steps=require_positive_int("steps", steps))
     if max_seconds is not None:
-        if not (isinstance(max_seconds, (int, float)) and max_seconds > 0):
-            raise ValueError(f"max_seconds must be a positive number, got {max_seconds!r}")
+        max_seconds = require_number("max_seconds", max_seconds, minimum=0, exclusive_min=True)
         cfg = cfg.replace(max_seconds=float(max_seconds))
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
