@@ -43,7 +43,7 @@ from typing import Any
 
 import torch
 
-from vecsketch._checks import describe, require_positive_int
+from vecsketch._checks import describe, require_number, require_positive_int
 from vecsketch.atomic import write_text_atomic
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
 from vecsketch.sketch_video import SketchVideo
@@ -368,12 +368,7 @@ def sketch_long_clip(
     chunk_frames, overlap = _check_settings(chunk_frames, overlap)
     if stitch not in STITCH_MODES:
         raise ValueError(f"stitch must be one of {', '.join(STITCH_MODES)}, got {stitch!r}")
-    if (
-        isinstance(anchor_weight, bool)
-        or not isinstance(anchor_weight, (int, float))
-        or not (math.isfinite(anchor_weight) and anchor_weight >= 0)
-    ):
-        raise ValueError(f"anchor_weight must be a number >= 0, got {anchor_weight!r}")
+    anchor_weight = require_number("anchor_weight", anchor_weight, minimum=0)
     if sketcher is not None:
         if not isinstance(sketcher, VideoSketcher):
             raise TypeError(f"sketcher must be a VideoSketcher, got {describe(sketcher)}")

@@ -21,11 +21,15 @@ their identity and their motion are untouched.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from vecsketch._checks import describe, require_float, require_shape, require_tensor
+from vecsketch._checks import (
+    describe,
+    require_float,
+    require_number,
+    require_shape,
+    require_tensor,
+)
 from vecsketch.imaging import gaussian_kernel1d
 
 __all__ = ["contour_distance", "stroke_visibility"]
@@ -76,11 +80,9 @@ def stroke_visibility(
     Returns:
         (T, N) in [0, 1], points' dtype (no gradient). Multiply the widths by it.
     """
-    for name, v, positive in (("threshold", threshold, False), ("softness", softness, True),
-                              ("sigma", sigma, False)):  # fmt: skip
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        if not ok or (v <= 0 if positive else v < 0):
-            raise ValueError(f"{name} must be a number {'> 0' if positive else '>= 0'}, got {v!r}")
+    threshold = require_number("threshold", threshold, minimum=0)
+    softness = require_number("softness", softness, minimum=0, exclusive_min=True)
+    sigma = require_number("sigma", sigma, minimum=0)
     d = contour_distance(points, distance)
     a = ((threshold + softness - d) / (2.0 * softness)).clamp(0.0, 1.0)
     if sigma > 0 and a.shape[0] > 1:
