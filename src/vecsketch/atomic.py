@@ -11,6 +11,9 @@ on their output folders before writing.
         cv2.imwrite(str(tmp), image)
     write_text_atomic("out/page.html", html)
     write_bytes_atomic("out/data.bin", payload)
+
+A full disk is raised as :class:`DiskFullError` (an ``OSError``, ENOSPC) naming the folder,
+whichever writer met it.
 """
 
 from __future__ import annotations
@@ -21,8 +24,11 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
+from vecsketch._file_errors import DiskFullError, failed_for_space, space_left
+
 __all__ = [
     "TEMP_MARKER",
+    "DiskFullError",
     "atomic_target",
     "write_text_atomic",
     "write_bytes_atomic",
@@ -64,18 +70,30 @@ def atomic_target(path: str | os.PathLike) -> Iterator[Path]:
     The parent folders are created. The temporary file lies in ``path``'s folder (a rename is
     atomic only within one file system) and keeps ``path``'s suffix. After the block it is
     fsynced and renamed over ``path``; on an exception it is removed and ``path`` is untouched.
-    A block that writes nothing to the temporary path raises ``FileNotFoundError``.
+    A block that writes nothing to the temporary path raises ``FileNotFoundError``; a full
+    disk, met by the block's writer or by the fsync, raises :class:`DiskFullError`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary_name(path)
     try:
-        yield tmp
-        if not tmp.is_file():
-            raise FileNotFoundError(f"nothing was written for {path} (expected {tmp.name})")
-        _fsync_file(tmp)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        try:
+            yield tmp
+            if not tmp.is_file():
+                raise FileNotFoundError(f"nothing was written for {path} (expected {tmp.name})")
+            if space_left(path.parent) == 0:
+                # OpenCV's video writer drops what does not fit without a word: a file that
+                # reached the last free byte may be shortened, and is never put in place.
+                raise DiskFullError(path.parent, path)
+            _fsync_file(tmp)
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        except DiskFullError:
+            raise
+        except Exception as exc:
+            if failed_for_space(exc, path.parent):
+                raise DiskFullError(path.parent, path) from exc
+            raise
     finally:
         if tmp.exists():
             tmp.unlink()

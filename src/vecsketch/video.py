@@ -15,8 +15,11 @@ masks ``(T, 1, H, W)`` bool, pixel (i, j) has its centre at (x, y) = (j + 0.5, i
 from __future__ import annotations
 
 import contextlib
+import logging
+import math
 import os
 import re
+import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -32,6 +35,7 @@ from vecsketch.atomic import atomic_target
 __all__ = [
     "IMAGE_EXTENSIONS", "DEFAULT_FPS", "MAX_IMAGE_PIXELS", "Clip", "ClipReader", "load_clip",
     "mask_square", "crop_pad", "to_uint8", "write_video", "write_image", "read_image",
+    "ClipInfo", "probe_clip", "available_memory", "format_bytes",
 ]  # fmt: skip
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -39,6 +43,7 @@ DEFAULT_FPS = 24.0
 #: Largest picture read (frame, mask, background, video frame), in pixels (width x height), as
 #: Pillow's default: a file whose header claims more is refused before anything is decoded.
 MAX_IMAGE_PIXELS = 89_478_485
+_log = logging.getLogger("vecsketch")
 
 
 @dataclass
@@ -83,8 +88,7 @@ class Clip:
                 require_tensor(name, a)
                 if tuple(a.shape) != (t, 2, 3):
                     raise ValueError(f"{name} must have shape {(t, 2, 3)}, got {tuple(a.shape)}")
-        if not (isinstance(self.fps, (int, float)) and self.fps > 0):
-            raise ValueError(f"fps must be a positive number, got {self.fps!r}")
+        _require_fps("fps", self.fps)
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
@@ -104,6 +108,13 @@ class Clip:
     @property
     def has_masks(self) -> bool:
         return self.masks is not None
+
+    @property
+    def empty_masks(self) -> list[int]:
+        """The frames whose mask has no foreground pixel (``[]`` without masks)."""
+        if self.masks is None:
+            return []
+        return (~self.masks.flatten(1).any(1)).nonzero().flatten().tolist()
 
     def subclip(self, start: int = 0, stop: int | None = None) -> Clip:
         """Frames ``start:stop`` (ground truth sliced along)."""
@@ -135,6 +146,63 @@ def _list_images(folder: Path, what: str) -> list[Path]:
     if not files:
         raise ValueError(f"no {what} found in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)})")
     return files
+
+
+def _require_source(source: object) -> Path:
+    if isinstance(source, bool) or not isinstance(source, (str, os.PathLike)):
+        raise TypeError(
+            f"source must be a folder of frames or a video file (a path), got {describe(source)}"
+        )
+    return Path(source)
+
+
+def _require_fps(name: str, fps: object) -> float:
+    """A frame rate: a finite number > 0 (what plays it is the previews' business)."""
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating)) or not (
+        math.isfinite(fps) and fps > 0
+    ):
+        raise ValueError(f"{name} must be a finite number > 0 (frames per second), got {fps!r}")
+    return float(fps)
+
+
+@contextlib.contextmanager
+def _decoder_log(path: Path) -> Iterator[list[str]]:
+    """Capture what the decoder (OpenCV's FFmpeg backend) prints on the process's stderr (file
+    descriptor 2) while the block runs, instead of letting it through raw; the lines are logged
+    at debug level (logger "vecsketch") and left in the yielded list."""
+    lines: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to capture
+        yield lines
+        return
+    with contextlib.suppress(Exception):
+        import sys
+
+        sys.stderr.flush()
+    with tempfile.TemporaryFile() as f:
+        os.dup2(f.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            f.seek(0)
+            text = f.read().decode("utf-8", "replace")
+            lines.extend(line.strip() for line in text.splitlines() if line.strip())
+            for line in lines:
+                _log.debug("decoder (%s): %s", path.name, line)
+
+
+def _warn_truncated(path: Path, decoded: int, promised: int) -> None:
+    # One frame of slack: containers that estimate the count from the duration round it.
+    if promised > decoded + 1:
+        warnings.warn(
+            f"video {path}: decoded {decoded} of the {promised} frames its header promises (the "
+            f"file is truncated or damaged); using those {decoded}",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 class _ImageTooLarge(ValueError):
@@ -216,17 +284,28 @@ def _open_video(path: Path) -> tuple[Any, float]:
             raise
         except ValueError:
             pass  # a picture Pillow cannot open may still be one OpenCV decodes
-    cap = cv2.VideoCapture(str(path))
+    with _decoder_log(path):
+        cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ValueError(f"cannot open video {path} (OpenCV could not decode it)")
     try:
         # Refused before decoding: FFmpeg would allocate whatever the header claims.
         size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         _check_pixels("video", path, *size)
+        fps = float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS  # 0: the header does not say
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"video {path}: its header gives {fps!r} frames per second, which "
+                             "is not a frame rate (re-encode it with one, e.g. ffmpeg -r 24)")  # fmt: skip
     except BaseException:
         cap.release()
         raise
-    return cap, float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS
+    return cap, fps
+
+
+def _promised_frames(cap: Any) -> int:
+    """The frame count the video's header gives (0 when it does not say)."""
+    n = cap.get(_cv2().CAP_PROP_FRAME_COUNT)
+    return int(n) if math.isfinite(n) and 0 < n < 2**53 else 0
 
 
 def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
@@ -236,17 +315,20 @@ def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], f
     frames: list[np.ndarray] = []
     count = 0
     try:
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            count += 1
-            if max_frames is None or len(frames) < max_frames:
-                frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        promised = _promised_frames(cap)
+        with _decoder_log(path):
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                count += 1
+                if max_frames is None or len(frames) < max_frames:
+                    frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     finally:
         cap.release()
     if not frames:
         raise ValueError(f"video {path} has no decodable frames")
+    _warn_truncated(path, count, promised)
     return frames, fps, count
 
 
@@ -383,6 +465,112 @@ class _Preprocess:
         return frames_t, masks_t
 
 
+# ----------------------------------------------------------------------------- sizes
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    """What :func:`load_clip` would return, read from the headers alone (:func:`probe_clip`).
+
+    - ``num_frames``: T, the frames kept (for a video, as many as its header promises: a
+      truncated file has fewer; 0 when the header does not say).
+    - ``height``, ``width``: the frames' size after crop and resize (with ``crop="mask"`` and
+      no ``size``, an upper bound: the square's side is at most the frame's longer side).
+    - ``fps``: the frame rate :func:`load_clip` gives the clip.
+    - ``source``: ``str(source)``.
+    """
+
+    num_frames: int
+    height: int
+    width: int
+    fps: float
+    source: str
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the clip's frames in memory: T x 3 x H x W float32 (4 bytes)."""
+        return self.num_frames * 3 * self.height * self.width * 4
+
+
+def probe_clip(
+    source: str | os.PathLike,
+    *,
+    max_frames: int | None = None,
+    size: int | tuple[int, int] | None = None,
+    crop: str | tuple[int, int, int, int] | None = None,
+    fps: float | None = None,
+) -> ClipInfo:
+    """The frame count, size and rate of a clip from its headers, nothing decoded.
+
+    Arguments as :func:`load_clip`'s (masks are not needed: a crop around them is square).
+    Raises as :func:`load_clip` for a missing or unreadable source.
+    """
+    src = _require_source(source)
+    if max_frames is not None:
+        max_frames = require_positive_int("max_frames", max_frames)
+    if fps is not None:
+        fps = _require_fps("fps", fps)
+    if not src.exists():
+        raise FileNotFoundError(f"clip source not found: {src}")
+    if src.is_dir():
+        files = _list_images(src, "frames")
+        with _open_image(files[0], "image") as im:
+            w, h = im.size
+        total, clip_fps = len(files), DEFAULT_FPS
+    else:
+        cap, clip_fps = _open_video(src)
+        try:
+            w = int(cap.get(_cv2().CAP_PROP_FRAME_WIDTH))
+            h = int(cap.get(_cv2().CAP_PROP_FRAME_HEIGHT))
+            total = _promised_frames(cap)
+        finally:
+            cap.release()
+    if crop == "mask":
+        h = w = max(h, w)
+    elif crop is not None and isinstance(crop, Sequence) and len(crop) == 4:
+        h = require_positive_int("crop height", crop[2])
+        w = require_positive_int("crop width", crop[3])
+    hh, ww = _target_size(size, h, w)
+    n = total if max_frames is None else min(total, max_frames)
+    return ClipInfo(n, hh, ww, fps if fps is not None else clip_fps, str(src))
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation without swapping (Linux: MemAvailable of
+    /proc/meminfo; elsewhere the free physical pages), or None when the system does not say."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes as a short text: ``"512 B"``, ``"3.1 MB"``, ``"4.8e+05 TB"`` (powers of 1000)."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.3g} TB"
+
+
+def _require_memory(frames: int, height: int, width: int, options: str) -> None:
+    need = frames * 3 * height * width * 4
+    avail = available_memory()
+    if avail is not None and need > avail:
+        raise ValueError(
+            f"{frames} frames of {width}x{height} need {format_bytes(need)} of memory ({frames} x "
+            f"3 x {height} x {width} x 4 bytes), more than the {format_bytes(avail)} available: "
+            f"refused before decoding; give a smaller {options}"
+        )
+
+
 # ----------------------------------------------------------------------------- public API
 
 
@@ -421,11 +609,15 @@ def load_clip(
         ValueError: no frames, unreadable file, frames of different sizes, mask count or size not
             matching the frames, ``crop="mask"`` without masks (each message names the file).
     """
-    src = Path(source)
+    src = _require_source(source)
     if max_frames is not None:
         max_frames = require_positive_int("max_frames", max_frames)
+    if fps is not None:
+        fps = _require_fps("fps", fps)
     if not src.exists():
         raise FileNotFoundError(f"clip source not found: {src}")
+    info = probe_clip(src, max_frames=max_frames, size=size, crop=crop)
+    _require_memory(max(info.num_frames, 1), info.height, info.width, "size or max_frames")
 
     if src.is_dir():
         files = _list_images(src, "frames")
@@ -476,7 +668,7 @@ def load_clip(
     return Clip(
         frames=frames_t,
         masks=masks_t,
-        fps=float(fps) if fps is not None else clip_fps,
+        fps=fps if fps is not None else clip_fps,
         source=str(src),
     )
 
@@ -501,6 +693,8 @@ class ClipReader:
         fps: the video's frame rate (24 for folders), or the ``fps`` given.
         source: ``str(source)``.
         has_masks: whether masks were given.
+        empty_masks: the kept frames whose mask has no foreground pixel (as read, before the
+            crop and resize), ``[]`` without masks.
     """
 
     def __init__(
@@ -513,9 +707,11 @@ class ClipReader:
         crop: str | tuple[int, int, int, int] | None = None,
         fps: float | None = None,
     ) -> None:
-        src = Path(source)
+        src = _require_source(source)
         if max_frames is not None:
             max_frames = require_positive_int("max_frames", max_frames)
+        if fps is not None:
+            fps = _require_fps("fps", fps)
         if not src.exists():
             raise FileNotFoundError(f"clip source not found: {src}")
         self._path = src
@@ -532,6 +728,7 @@ class ClipReader:
             total, h, w, clip_fps = self._scan_video(src)
         self.num_frames = total if max_frames is None else min(total, max_frames)
         self._masks: list[Path] | None = None
+        self.empty_masks: list[int] = []
         union = None
         if masks is not None:
             mask_files = _list_images(Path(masks), "masks")
@@ -542,15 +739,15 @@ class ClipReader:
                 )
             self._masks = mask_files[: self.num_frames]
             union = np.zeros((h, w), dtype=bool)
-            for mp in self._masks:  # one mask at a time: checked, and the union for the crop
-                union |= self._mask(mp, h, w)
+            for i, mp in enumerate(self._masks):  # one at a time: checked, and the crop's union
+                m = self._mask(mp, h, w)
+                if not m.any():
+                    self.empty_masks.append(i)
+                union |= m
         self._size = (h, w)
         self._prep = _Preprocess(crop, size, h, w, union, masks is not None)
         self.height, self.width = self._prep.hw
-        if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float))
-                                or not fps > 0):  # fmt: skip
-            raise ValueError(f"fps must be a positive number, got {fps!r}")
-        self.fps = float(fps) if fps is not None else clip_fps
+        self.fps = fps if fps is not None else clip_fps
         self.source = str(src)
         self.has_masks = masks is not None
 
@@ -582,6 +779,7 @@ class ClipReader:
                 f"read(start, stop) needs 0 <= start < stop <= {self.num_frames} (the clip's "
                 f"frames), got start={start}, stop={stop}"
             )
+        _require_memory(stop - start, self.height, self.width, "size or chunk of frames")
         if self._files is not None:
             images = [self._image(p) for p in self._files[start:stop]]
         else:
@@ -618,15 +816,18 @@ class ClipReader:
         cap, fps = _open_video(path)
         count, hw = 0, None
         try:
-            ok, bgr = cap.read()
-            if ok:
-                count, hw = 1, bgr.shape[:2]
-                while cap.grab():
-                    count += 1
+            promised = _promised_frames(cap)
+            with _decoder_log(path):
+                ok, bgr = cap.read()
+                if ok:
+                    count, hw = 1, bgr.shape[:2]
+                    while cap.grab():
+                        count += 1
         finally:
             cap.release()
         if not count:
             raise ValueError(f"video {path} has no decodable frames")
+        _warn_truncated(path, count, promised)
         return count, hw[0], hw[1], fps
 
     def _image(self, path: Path) -> np.ndarray:
@@ -658,12 +859,13 @@ class ClipReader:
                 raise self._ended()
             self._pos += 1
         out = []
-        while self._pos < stop:
-            ok, bgr = self._cap.read()
-            if not ok:
-                raise self._ended()
-            out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-            self._pos += 1
+        with _decoder_log(self._path):
+            while self._pos < stop:
+                ok, bgr = self._cap.read()
+                if not ok:
+                    raise self._ended()
+                out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                self._pos += 1
         return out
 
 

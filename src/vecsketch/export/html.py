@@ -34,7 +34,7 @@ from urllib.parse import quote
 from vecsketch._checks import describe
 from vecsketch.atomic import write_text_atomic
 from vecsketch.export.fills import require_video
-from vecsketch.export.previews import mp4_codec
+from vecsketch.export.previews import mp4_codec, playable_fps
 from vecsketch.sketch_video import SketchVideo
 
 __all__ = ["html_page"]
@@ -79,7 +79,16 @@ def _media(name: str, value: Media, out_dir: Path) -> list[Path]:
 
 
 def _url(rel: Path) -> str:
-    return _html.escape(quote(rel.as_posix()), quote=True)
+    # The file name's own bytes, percent-encoded: also a name that is not UTF-8 (os.fsencode
+    # gives back the bytes Python decoded with surrogate escapes) links to its file.
+    return _html.escape(quote(os.fsencode(rel.as_posix())), quote=True)
+
+
+def _shown(name: str) -> str:
+    """A file name as text for the page: a name that is not UTF-8 has its undecodable bytes
+    written as ``\\xNN`` (they would make the page itself impossible to encode)."""
+    raw = os.fsencode(name)
+    return _html.escape(raw.decode("utf-8", "backslashreplace"))
 
 
 def _video_type(full: Path) -> str:
@@ -133,6 +142,9 @@ _SCRIPT = """\
   var root = document.getElementById("vs-viewer");
   var T = parseInt(root.getAttribute("data-frames"), 10);
   var fps = parseFloat(root.getAttribute("data-fps"));
+  // The movies' own rate: a clip's rate that players do not take is written as one they do
+  // (vecsketch.export.previews.playable_fps), so frame k lies at another time in them.
+  var movieFps = parseFloat(root.getAttribute("data-movie-fps")) || fps;
   var svg = root.querySelector("#vs-panels svg");
   var videos = Array.prototype.slice.call(root.querySelectorAll("#vs-panels video"));
   var playBtn = document.getElementById("vs-play");
@@ -147,7 +159,7 @@ _SCRIPT = """\
   function position() {
     return playing ? base + (performance.now() - baseNow) * fps / 1000 : base;
   }
-  function target() { return (want + 0.5) / fps; }
+  function target() { return (want + 0.5) / movieFps; }
   function atTarget(v) { return Math.abs(v.currentTime - target()) <= 1e-4; }
   function syncVideo(v) {
     // A video without metadata or still seeking is set again on its next loadedmetadata /
@@ -164,11 +176,11 @@ _SCRIPT = """\
     if (v.seeking || !atTarget(v) || v.readyState < 2) return false;
     return shownFrame(i) === want || !rvfc || idle[i] > 8;
   }
-  function shownFrame(i) { return shown[i] === null ? null : Math.round(shown[i] * fps); }
+  function shownFrame(i) { return shown[i] === null ? null : Math.round(shown[i] * movieFps); }
   function show() {
     if (frame === want || !videos.every(function (v, i) { return presented(i); })) return;
     frame = want;
-    if (svg) svg.setCurrentTime(target());
+    if (svg) svg.setCurrentTime((want + 0.5) / fps);
     slider.value = String(frame);
     label.textContent = "frame " + frame + " / " + T;
   }
@@ -338,7 +350,7 @@ def _hidden(rel: Path) -> bool:
 def _file_item(out_dir: Path, path: Path) -> str:
     rel = path.relative_to(out_dir)
     note = f"{_kind(path)}, {_size(path.stat().st_size)}"
-    return (f'<li><a href="{_url(rel)}">{_html.escape(rel.as_posix())}</a> '
+    return (f'<li><a href="{_url(rel)}">{_shown(rel.as_posix())}</a> '
             f'<span class="note">{_html.escape(note)}</span></li>')  # fmt: skip
 
 
@@ -356,7 +368,7 @@ def _outputs(out_dir: Path, page: str) -> str:
             inner = ""
             if len(files) <= _LIST_FOLDER_FILES:
                 inner = "<ul>" + "".join(_file_item(out_dir, f) for f in files) + "</ul>"
-            items.append(f'<li><a href="{_url(rel)}/">{_html.escape(p.name)}/</a> '
+            items.append(f'<li><a href="{_url(rel)}/">{_shown(p.name)}/</a> '
                          f'<span class="note">folder, {len(files)} files</span>{inner}</li>')  # fmt: skip
     return "<ul>\n" + "\n".join(items) + "\n</ul>"
 
@@ -434,6 +446,9 @@ def html_page(
     if viewer:
         frames, fps, strokes = timing
         data = f' data-frames="{frames}" data-fps="{fps!r}" data-strokes="{strokes}"'
+        movie_fps = playable_fps(fps, "movie") if fps > 0 else fps
+        if movie_fps != fps:
+            data += f' data-movie-fps="{movie_fps!r}"'
         controls = _controls(frames, fps, strokes)
         script = f"<script>\n{_SCRIPT}</script>"
     else:

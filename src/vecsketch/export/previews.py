@@ -22,6 +22,11 @@ Codecs:
 
 Both video codecs need even sizes: an odd height or width is padded by one pixel (the last
 row/column repeated), since OpenCV would otherwise crop silently.
+
+Frame rates: players take a movie of :data:`MOVIE_FPS_RANGE` fps and a GIF of
+:data:`GIF_FPS_RANGE` fps (delays of 2 to 65535 cs: browsers slow a 0- or 1-cs delay down to
+10 cs). A rate outside them (a 1000 fps camera, a 0.001 fps time lapse) is written as the
+nearest rate players take, every frame kept (:func:`playable_fps`), and one warning says so.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import warnings
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
@@ -50,7 +56,7 @@ from vecsketch.video import to_uint8
 
 __all__ = [
     "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "mp4_codec",
-    "MP4_CODECS", "MovieWriter",
+    "MP4_CODECS", "MovieWriter", "playable_fps", "MOVIE_FPS_RANGE", "GIF_FPS_RANGE",
 ]  # fmt: skip
 
 Source = SketchVideo | torch.Tensor
@@ -60,6 +66,46 @@ MP4_CODECS = ("auto", "h264", "mp4v")
 _INSTALL = "pip install 'vecsketch[video]'"
 _log = logging.getLogger("vecsketch")
 _state = {"told_mp4v": False}  # the mp4v fallback is reported once per process
+
+#: Frame rates (fps) at which MP4 and WebM previews are written: what players (and OpenCV's
+#: mp4v and VP8 writers, which refuse 0.001 and 1e5) take.
+MOVIE_FPS_RANGE = (0.1, 240.0)
+#: Frame rates of GIF previews: delays of 2 to 65535 centiseconds.
+GIF_FPS_RANGE = (100.0 / 65535.0, 50.0)
+_FPS_RANGES = {"movie": MOVIE_FPS_RANGE, "gif": GIF_FPS_RANGE}
+
+
+def playable_fps(fps: float, kind: str = "movie") -> float:
+    """The rate a preview of ``fps`` frames per second is written at: ``fps`` itself inside the
+    range players take (``kind`` "movie": :data:`MOVIE_FPS_RANGE`, "gif":
+    :data:`GIF_FPS_RANGE`), else the range's nearer end (``inf`` -> its top).
+
+    Raises ``ValueError`` for a rate that is not a number > 0 (NaN, 0, negative).
+    """
+    if kind not in _FPS_RANGES:
+        raise ValueError(f"kind must be 'movie' or 'gif', got {kind!r}")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise ValueError(f"fps must be a number > 0, got {fps!r}")
+    lo, hi = _FPS_RANGES[kind]
+    return float(min(max(float(fps), lo), hi))
+
+
+def _written_rate(fps: float, kind: str) -> float:
+    """:func:`playable_fps`, with one warning per process and source rate when it differs
+    (the text names both kinds, so every preview of a run repeats the same warning, which
+    Python shows once)."""
+    rate = playable_fps(fps, kind)
+    if rate != fps:
+        movie, gif = playable_fps(fps, "movie"), playable_fps(fps, "gif")
+        warnings.warn(
+            f"{fps:g} fps is outside what players take (movies {MOVIE_FPS_RANGE[0]:g}-"
+            f"{MOVIE_FPS_RANGE[1]:g} fps, GIFs {GIF_FPS_RANGE[0]:.3g}-{GIF_FPS_RANGE[1]:g} fps): "
+            f"the previews are written at {movie:g} fps (MP4, WebM) and {gif:.3g} fps (GIF), "
+            "every frame kept",
+            UserWarning,
+            stacklevel=2,
+        )
+    return rate
 
 
 def _frames(
@@ -248,7 +294,8 @@ class MovieWriter:
 
     Args:
         path: the output file (``.mp4``, ``.m4v`` or ``.webm``).
-        fps: frame rate (> 0).
+        fps: frame rate (> 0); written as :func:`playable_fps` (``self.fps``), with a warning
+            when that differs.
         codec: for ``.mp4``, one of :data:`MP4_CODECS`.
     """
 
@@ -258,7 +305,7 @@ class MovieWriter:
             raise ValueError(f"fps must be a number > 0, got {fps!r}")
         if codec not in MP4_CODECS:
             raise ValueError(f"codec must be one of {', '.join(MP4_CODECS)}, got {codec!r}")
-        self.path, self.fps = path, float(fps)
+        self.path, self.fps = path, _written_rate(float(fps), "movie")
         self._kind = ("cv2", "VP80") if path.suffix.lower() == ".webm" else _mp4_backend(codec)
         self._stack: contextlib.ExitStack | None = None
         self._sink: Any = None
@@ -522,7 +569,8 @@ def write_gif(
     Args:
         source: a SketchVideo or frames (T, 3, H, W) in [0, 1].
         path: output file ending in ``.gif``.
-        fps: frame rate (default the video's; required for frames). GIF timing has 10-ms steps.
+        fps: frame rate (default the video's; required for frames). GIF timing has 10-ms steps;
+            a rate outside :data:`GIF_FPS_RANGE` is written as :func:`playable_fps` (a warning).
         scale, background: rendering options (SketchVideo only).
         loop: number of loops, 0 = forever.
     Returns:
@@ -532,9 +580,7 @@ def write_gif(
 
     path = _suffix("path", path, (".gif",))
     arr, rate = _frames(source, fps, scale, background, need_fps=True)
-    durations = gif_durations(len(arr), rate)
-    if min(durations) <= 0:
-        raise ValueError(f"fps={rate} is too high for GIF (10-ms steps): use write_webm")
+    durations = gif_durations(len(arr), _written_rate(rate, "gif"))
     images = [Image.fromarray(im) for im in arr]
     with atomic_target(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
