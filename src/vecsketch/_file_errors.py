@@ -22,18 +22,29 @@ class DiskFullError(OSError):
 
     An ``OSError`` with ``errno`` ENOSPC; ``folder`` and ``path`` (the file being written) are
     attributes, and ``str()`` is one line: ``"No space left on device writing into DIR"``.
+    Raised before a run starts (:func:`vecsketch.export.require_free_space`), ``needed`` and
+    ``free`` (bytes) say by how much it falls short; else they are None.
     """
 
-    def __init__(self, folder: str | os.PathLike, path: str | os.PathLike | None = None) -> None:
+    def __init__(self, folder: str | os.PathLike, path: str | os.PathLike | None = None, *,
+                 needed: int | None = None, free: int | None = None) -> None:  # fmt: skip
         super().__init__(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path or folder))
         self.folder = Path(folder)
         self.path = Path(path) if path is not None else None
+        self.needed, self.free = needed, free
 
     def __str__(self) -> str:
+        if self.needed is not None and self.free is not None:
+            return (f"No space left on device for {self.folder}: about {self.needed / 1e6:.1f} MB "
+                    f"are needed, {self.free / 1e6:.1f} MB are free")  # fmt: skip
         return f"No space left on device writing into {self.folder}"
 
     def __reduce__(self):  # pickled across processes as it was made (not as a plain OSError)
-        return (type(self), (self.folder, self.path))
+        return (_rebuild, (self.folder, self.path, self.needed, self.free))
+
+
+def _rebuild(folder, path, needed, free) -> DiskFullError:
+    return DiskFullError(folder, path, needed=needed, free=free)
 
 
 _FULL_ERRNOS = {errno.ENOSPC} | ({errno.EDQUOT} if hasattr(errno, "EDQUOT") else set())

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import re
 import signal
@@ -79,8 +80,8 @@ def _positive_float(text: str) -> float:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {v}")
+    if not (v > 0 and math.isfinite(v)):  # inf, a scale or time no run can reach, too
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
     return v
 
 
@@ -243,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument(
         "svg", metavar="FILE.svg", help="an SVG of cubic stroke paths (e.g. svg/frame_00000.svg)"
     )
-    rd.add_argument("--png", required=True, metavar="OUT", help="output PNG file")
+    rd.add_argument("--png", required=True, metavar="OUT",
+                    help="output PNG file (a folder: OUT/NAME.png, NAME the SVG's)")  # fmt: skip
     rd.add_argument(
         "--scale",
         type=_positive_float,
@@ -429,50 +431,21 @@ def _apply(video, args, stream: bool = False):
     return video, background
 
 
-_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
-
-
 def _load_background(path: str, video, stream: bool = False):
-    """A still (3, H, W) or frames (T, 3, H, W) at the sketch's canvas size; with ``stream``,
-    a video is an open :class:`~vecsketch.video.ClipReader` instead (read a chunk at a time)."""
-    from vecsketch.video import ClipReader
+    """The ``--background`` at the sketch's canvas (a still, frames, or with ``stream`` an open
+    reader of a video: :func:`vecsketch.export.load_background`)."""
+    from vecsketch import export
 
-    p = Path(path)
-    if not p.exists():
-        raise CliError(f"background not found: {p}")
-    if p.is_dir() or p.suffix.lower() not in _IMAGE_SUFFIXES:
-        bg = ClipReader(p, size=(video.height, video.width))
-        if bg.num_frames < video.num_frames:
-            bg.close()
-            raise CliError(f"background {p} has {bg.num_frames} frames, the sketch has "
-                           f"{video.num_frames}: give a still image or a long enough video")  # fmt: skip
-        if stream:
-            return bg
-        with bg:
-            return bg.read(0, video.num_frames).frames
-    import torch.nn.functional as F
-
-    from vecsketch.video import read_image
-
-    try:  # refuses decompression bombs before decoding them
-        img = read_image(p)
-    except OSError as exc:
-        raise CliError(f"cannot read background image {p}: {exc}") from None
-    if tuple(img.shape[-2:]) != (video.height, video.width):
-        img = F.interpolate(img[None], size=(video.height, video.width), mode="bicubic",
-                            align_corners=False, antialias=True)[0].clamp(0, 1)  # fmt: skip
-    return img.contiguous()
+    return export.load_background(path, video.height, video.width, video.num_frames,
+                                  stream=stream)  # fmt: skip
 
 
 def _on_canvas(frames, video):
     """Input frames at the sketch's canvas size (a resized sketch, --scale, is overlaid on the
     clip resampled to its canvas)."""
-    if frames.shape[-2:] == (video.height, video.width):
-        return frames
-    import torch.nn.functional as F
+    from vecsketch.export.background import on_canvas
 
-    return F.interpolate(frames, size=(video.height, video.width), mode="bilinear",
-                         align_corners=False, antialias=True).clamp(0, 1)  # fmt: skip
+    return on_canvas(frames, video)
 
 
 def _export(video, out: Path, clip, background, quiet: bool) -> dict:
@@ -481,18 +454,13 @@ def _export(video, out: Path, clip, background, quiet: bool) -> dict:
     frames = _on_canvas(clip.frames, video) if clip is not None else None
     paths = export.export_all(video, out, clip=frames, progress=not quiet)
     if background is not None:
-        comp = export.on_background(video, background.to(video.points.dtype))
-        paths["background_png"] = export.write_png_frames(comp, out / "on_background")
-        paths["background_mp4"] = export.write_mp4(comp, out / "on_background.mp4", fps=video.fps)
-        paths["background_gif"] = export.write_gif(comp, out / "on_background.gif", fps=video.fps)
+        paths.update(export.export_on_background(video, background, out))
     return paths
 
 
 def _export_streamed(video, out: Path, reader, background, quiet: bool, chunk: int) -> dict:
     """:func:`_export` for a long sketch: frames read, rendered and written ``chunk`` at a time;
     no GIFs (a GIF is assembled in memory)."""
-    import dataclasses
-
     from vecsketch import export
 
     frames = None
@@ -503,19 +471,7 @@ def _export_streamed(video, out: Path, reader, background, quiet: bool, chunk: i
 
     paths = export.export_streamed(video, out, frames=frames, chunk=chunk, progress=not quiet)
     if background is not None:
-        T = video.num_frames
-        with export.MovieWriter(out / "on_background.mp4", fps=video.fps) as movie:
-            for a in range(0, T, chunk):
-                b = min(a + chunk, T)
-                part = dataclasses.replace(
-                    video, points=video.points[a:b], widths=video.widths[a:b]
-                )
-                bg = background if hasattr(background, "dim") else background.read(a, b).frames
-                comp = export.on_background(part, bg.to(video.points.dtype))
-                export.write_png_frames(comp, out / "on_background", first=a, total=T)
-                movie.write(comp)
-        paths["background_png"] = out / "on_background"
-        paths["background_mp4"] = out / "on_background.mp4"
+        paths.update(export.export_on_background(video, background, out, chunk=chunk))
     return paths
 
 
@@ -555,7 +511,9 @@ def cmd_sketch(args) -> int:
     if args.clip_weights and not Path(args.clip_weights).expanduser().exists():
         raise CliError(f"--clip-weights {args.clip_weights}: no such file")
     plan = _check_chunks(args)
+    _check_resources(args, out, plan)  # memory and disk, from the clip's headers
     clip = _load_input_clip(args)
+    _check_loaded_clip(clip, args)
     print(f"clip: {clip.num_frames} frames of {clip.height}x{clip.width} from {args.input}"
           + (" with masks" if clip.has_masks else " (no masks)"))  # fmt: skip
     cfg = SketchConfig(
@@ -586,18 +544,80 @@ def cmd_sketch(args) -> int:
         return _run(_sketcher(cfg), None, out, args, t0, reader=clip)
 
 
+def _check_resources(args, out: Path, plan) -> None:
+    """Before anything is decoded: the clip's frames (a chunk's, for a long clip) must fit in
+    memory, and what the run writes must fit in ``out``'s free space. Sets
+    ``args.estimated_bytes`` (what a full disk's message asks to free)."""
+    from vecsketch.atlas import AtlasConfig, LayeredAtlas
+    from vecsketch.export import estimate_run_bytes, require_free_space
+    from vecsketch.video import available_memory, format_bytes, probe_clip
+
+    crop = args.crop if args.crop else ("mask" if args.masks else None)
+    info = probe_clip(args.input, max_frames=args.max_frames, size=args.size,
+                      crop=None if crop == "none" else crop)  # fmt: skip
+    T = max(info.num_frames, 1)  # 0: the header does not say; checked again as it is read
+    held = min(T, args.chunk_frames)
+    avail = available_memory()
+    if avail is not None and held * 3 * info.height * info.width * 4 > avail:
+        raise CliError(f"{held} frames of {info.width}x{info.height} (--size {_shown_size(args.size)}"
+                       f") need {format_bytes(held * 3 * info.height * info.width * 4)} of memory "
+                       f"({held} x 3 x {info.height} x {info.width} x 4 bytes), more than the "
+                       f"{format_bytes(avail)} available: give a smaller --size or --max-frames")  # fmt: skip
+    chunks = plan(T)
+    scale = args.scale or 1.0
+    params = 0
+    if not args.frame_wise:
+        longest = max(b - a for a, b in chunks)
+        atlas = LayeredAtlas(AtlasConfig.default(), info.height, info.width, longest)
+        params = sum(p.numel() for p in atlas.parameters()) * len(chunks)
+    need = estimate_run_bytes(T, max(1, round(info.height * scale)),
+                              max(1, round(info.width * scale)), num_strokes=args.strokes,
+                              gif=len(chunks) == 1, atlas_parameters=params,
+                              background=bool(args.background))  # fmt: skip
+    args.estimated_bytes = need
+    earlier = sum(p.stat().st_size for p in _run_outputs(out)) if (args.resume or args.force) else 0
+    require_free_space(out, need, reclaimable=earlier)
+
+
+def _shown_size(size) -> str:
+    return f"{size[0]}x{size[1]}" if isinstance(size, tuple) else str(size)
+
+
+def _check_loaded_clip(clip, args) -> None:
+    """What the clip's frames say, before training: empty masks (no stroke could start there)
+    and a frame rate the previews are written at another rate for (a warning)."""
+    from vecsketch.export import preview_rates
+
+    empty = clip.empty_masks
+    if empty:
+        shown = ", ".join(map(str, empty[:10])) + (", ..." if len(empty) > 10 else "")
+        raise CliError(f"--masks {args.masks}: {len(empty)} of the {clip.num_frames} masks are "
+                       f"empty (no pixel > 127: frames {shown}); strokes start on the foreground, "
+                       "so every frame needs some: fix those masks, or leave --masks out")  # fmt: skip
+    preview_rates(clip.fps)  # a rate players do not take: the previews' warning, said now
+
+
 def _check_chunks(args):
-    """The chunk settings, checked before anything is read: a plan for a clip's frame count."""
+    """The chunk settings, checked before anything is read: a plan for a clip's frame count.
+
+    The rule is :func:`vecsketch.long_clip.plan_chunks`'s, said here in the options' names; a
+    rule of the library's that this check does not know is reported with its own words."""
     from vecsketch.long_clip import plan_chunks
 
+    C, O = args.chunk_frames, args.chunk_overlap
+    if O >= C:
+        raise CliError(f"--chunk-overlap must be smaller than --chunk-frames, got "
+                       f"--chunk-overlap {O} and --chunk-frames {C}")  # fmt: skip
+    if C < 3 * O:
+        raise CliError(f"--chunk-frames must be at least 3 x --chunk-overlap, so that the {O} "
+                       "frames a chunk shares with the previous chunk and those it shares with "
+                       f"the next never meet; got --chunk-frames {C} and --chunk-overlap {O}: "
+                       "lower --chunk-overlap or raise --chunk-frames")  # fmt: skip
     try:
-        plan_chunks(args.chunk_frames + 1, args.chunk_frames, args.chunk_overlap)
+        plan_chunks(C + 1, C, O)
     except ValueError as exc:
-        msg = (
-            str(exc).replace("chunk_frames", "--chunk-frames").replace("overlap", "--chunk-overlap")
-        )
-        raise CliError(msg) from None
-    return lambda n: plan_chunks(n, args.chunk_frames, args.chunk_overlap)
+        raise CliError(f"--chunk-frames {C} with --chunk-overlap {O}: {exc}") from None
+    return lambda n: plan_chunks(n, C, O)
 
 
 def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) -> int:
@@ -683,15 +703,16 @@ def cmd_demo(args) -> int:
 
 
 def cmd_render(args) -> int:
-    import numpy as np
     import torch
-    from PIL import Image
 
     from vecsketch import SketchVideo, load_svg
-    from vecsketch.atomic import atomic_target
     from vecsketch.export import Fills, render, with_fills
     from vecsketch.export.color import parse_color
+    from vecsketch.video import write_image
 
+    out = Path(args.png)
+    if out.is_dir():  # a folder: the PNG goes into it, named after the SVG
+        out = out / (Path(args.svg).stem + ".png")
     s = load_svg(args.svg)
     rgb = parse_color("--background", args.background, 1, dtype=torch.float32, device="cpu")[0, :3]
     video = SketchVideo(s.points[None], s.widths[None], s.colors, s.height, s.width, 1.0, {})
@@ -700,11 +721,7 @@ def cmd_render(args) -> int:
         fills = Fills(tuple(filled), tuple(tuple(s.fills[k].tolist()) for k in filled), s.fill_rule)
         video = with_fills(video, fills)
     img = render(video, background=rgb, scale=args.scale)[0]
-    out = Path(args.png)
-    with atomic_target(out) as tmp:  # a failed or interrupted write leaves no partial PNG
-        Image.fromarray((img.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(
-            tmp, format="PNG"
-        )
+    write_image(out, img)  # atomic: a failed or interrupted write leaves no partial PNG
     print(f"wrote {out} ({img.shape[2]}x{img.shape[1]}, {s.points.shape[0]} strokes"
           + (f", {len(filled)} filled)" if filled else ")"))  # fmt: skip
     return 0
@@ -775,6 +792,26 @@ def _sigterm_as_ctrl_c() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _disk_full_line(exc, args) -> str:
+    """A full disk in one line: by how much, and how to go on (``--resume`` keeps the
+    checkpoints already written: the training done is not lost)."""
+    import shutil
+
+    if exc.needed is not None and exc.free is not None:
+        short = math.ceil((exc.needed - exc.free) / 1e6)
+        return (f"not enough space in {exc.folder}: this run writes about "
+                f"{math.ceil(exc.needed / 1e6)} MB and {exc.free / 1e6:.0f} MB are free: free "
+                f"{short} MB, or give a smaller --size or --max-frames")  # fmt: skip
+    need = getattr(args, "estimated_bytes", None)
+    try:
+        free = shutil.disk_usage(exc.folder).free
+    except OSError:
+        free = 0
+    short = max(1, math.ceil(((need or 0) - free) / 1e6))
+    again = " with --resume" if getattr(args, "command", None) in ("sketch", "demo") else ""
+    return f"no space left on device writing into {exc.folder}: free {short} MB and run again{again}"
 
 
 def _is_user_error(exc: BaseException) -> bool:
@@ -856,6 +893,10 @@ def main(argv: list[str] | None = None) -> int:
         # One line: a message's lines (e.g. the places searched for CLIP weights) joined.
         msg = " ".join(line.strip() for line in str(exc).strip().splitlines() if line.strip())
         msg = msg or type(exc).__name__
+        from vecsketch.atomic import DiskFullError
+
+        if isinstance(exc, DiskFullError):
+            msg = _disk_full_line(exc, args)
         if _is_user_error(exc):
             print(f"vecsketch {args.command}: error: {msg}", file=sys.stderr)
             return 2

@@ -10,6 +10,10 @@ Outputs (docs/export.md):
 - :func:`html_page`: input | sketch | overlay side by side, relative links.
 - :func:`export_all`: all of the above into one folder; :func:`export_streamed`: the same (but
   the GIFs) for long videos, a chunk of frames at a time (:class:`MovieWriter`).
+- :func:`load_background`, :func:`export_on_background`: the sketch over a still or a video,
+  written as PNG frames, MP4 and GIF.
+- :func:`playable_fps`, :func:`preview_rates`: the frame rates previews are written at.
+- :func:`estimate_run_bytes`, :func:`require_free_space`: disk space, checked before a run.
 
 Applications (docs/applications.md), each returning a new SketchVideo unless noted:
 :func:`recolor`, :func:`scale_widths`, :func:`resize`, :func:`fill_closed` (fills stored in
@@ -18,6 +22,7 @@ Applications (docs/applications.md), each returning a new SketchVideo unless not
 
 from vecsketch.export.animated_svg import animated_svg, animated_svg_string, key_times
 from vecsketch.export.applications import fill_closed, recolor, resize, scale_widths
+from vecsketch.export.background import export_on_background, load_background
 from vecsketch.export.bundle import (
     DEFAULT_FORMATS,
     FORMATS,
@@ -41,12 +46,15 @@ from vecsketch.export.html import html_page
 from vecsketch.export.previews import (
     MovieWriter,
     gif_durations,
+    playable_fps,
+    preview_rates,
     write_gif,
     write_mp4,
     write_png_frames,
     write_webm,
 )
 from vecsketch.export.render import render
+from vecsketch.export.space import estimate_run_bytes, require_free_space
 
 __all__ = [
     "animated_svg", "animated_svg_string", "key_times",
@@ -56,6 +64,8 @@ __all__ = [
     "overlay_frames", "on_background", "contact_sheet",
     "html_page",
     "export_all", "export_streamed", "FORMATS", "DEFAULT_FORMATS", "STREAMED_FORMATS",
+    "load_background", "export_on_background", "playable_fps", "preview_rates",
+    "estimate_run_bytes", "require_free_space",
     "recolor", "scale_widths", "resize", "fill_closed",
     "Fills", "FILL_RULES", "get_fills", "with_fills", "closed_strokes", "self_intersecting",
     "fill_coverage", "paint_fills", "polygonize",

@@ -56,7 +56,8 @@ from vecsketch.video import to_uint8
 
 __all__ = [
     "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "mp4_codec",
-    "MP4_CODECS", "MovieWriter", "playable_fps", "MOVIE_FPS_RANGE", "GIF_FPS_RANGE",
+    "MP4_CODECS", "MovieWriter", "playable_fps", "preview_rates", "MOVIE_FPS_RANGE",
+    "GIF_FPS_RANGE",
 ]  # fmt: skip
 
 Source = SketchVideo | torch.Tensor
@@ -90,22 +91,26 @@ def playable_fps(fps: float, kind: str = "movie") -> float:
     return float(min(max(float(fps), lo), hi))
 
 
-def _written_rate(fps: float, kind: str) -> float:
-    """:func:`playable_fps`, with one warning per process and source rate when it differs
-    (the text names both kinds, so every preview of a run repeats the same warning, which
-    Python shows once)."""
-    rate = playable_fps(fps, kind)
-    if rate != fps:
-        movie, gif = playable_fps(fps, "movie"), playable_fps(fps, "gif")
+def preview_rates(fps: float) -> tuple[float, float]:
+    """The rates previews of a ``fps`` video are written at: (MP4 and WebM, GIF), each
+    :func:`playable_fps`. When either differs from ``fps`` a warning says so; the text
+    depends on ``fps`` alone, so a run that writes many previews shows it once."""
+    movie, gif = playable_fps(fps, "movie"), playable_fps(fps, "gif")
+    if movie != fps or gif != fps:
         warnings.warn(
             f"{fps:g} fps is outside what players take (movies {MOVIE_FPS_RANGE[0]:g}-"
             f"{MOVIE_FPS_RANGE[1]:g} fps, GIFs {GIF_FPS_RANGE[0]:.3g}-{GIF_FPS_RANGE[1]:g} fps): "
             f"the previews are written at {movie:g} fps (MP4, WebM) and {gif:.3g} fps (GIF), "
             "every frame kept",
             UserWarning,
-            stacklevel=2,
+            stacklevel=1,  # one place for every preview: Python shows the warning once
         )
-    return rate
+    return movie, gif
+
+
+def _written_rate(fps: float, kind: str) -> float:
+    movie, gif = preview_rates(fps)
+    return movie if kind == "movie" else gif
 
 
 def _frames(
@@ -187,13 +192,16 @@ def write_png_frames(
 def _quiet_native_stderr() -> Iterator[None]:
     """Silence C-level stderr: OpenCV's FFmpeg backend prints a harmless fourcc-tag notice for
     WebM (it then picks the right tag itself) that no log level turns off."""
+    # The process's file descriptor 2, where C code writes, whatever sys.stderr is now (a
+    # test's capture, a notebook's stream) and whether or not it has a fileno.
+    fd = 2
+    with contextlib.suppress(Exception):
+        sys.stderr.flush()
     try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):
+        saved = os.dup(fd)
+    except OSError:
         yield
         return
-    sys.stderr.flush()
-    saved = os.dup(fd)
     try:
         with open(os.devnull, "w") as null:
             os.dup2(null.fileno(), fd)
