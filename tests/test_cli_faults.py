@@ -174,7 +174,7 @@ def test_the_line_names_the_folder_and_the_way_on(frames_dir, tmp_path, monkeypa
     monkeypatch.setattr(atomic, "_fsync_file", fsync)
     assert main(["sketch", str(frames_dir), "--out", str(out), *TINY]) == 2
     (line,) = _errors(capsys.readouterr().err)
-    assert f"no space left on device writing into {out}: free " in line
+    assert f"No space left on device writing into {out}: free " in line
     assert line.endswith(" MB and run again with --resume"), line
     assert not (out / "index.html").exists() and (out / "sketch.svg").is_file()
     monkeypatch.undo()

@@ -811,7 +811,8 @@ def _disk_full_line(exc, args) -> str:
         free = 0
     short = max(1, math.ceil(((need or 0) - free) / 1e6))
     again = " with --resume" if getattr(args, "command", None) in ("sketch", "demo") else ""
-    return f"no space left on device writing into {exc.folder}: free {short} MB and run again{again}"
+    # (capitalised as the system says it: scripts grep for "No space left")
+    return f"No space left on device writing into {exc.folder}: free {short} MB and run again{again}"
 
 
 def _is_user_error(exc: BaseException) -> bool:
