@@ -17,7 +17,7 @@ from vecsketch._checks import (
     require_positive_int,
 )
 
-__all__ = ["SketchConfig"]
+__all__ = ["SketchConfig", "new_stroke_length"]
 
 _DTYPES = ("float32", "float64")
 #: The fields that are True or False (anything else, "no" included, is refused).
@@ -293,3 +293,17 @@ def _require_number(name: str, v: object, *, positive: bool) -> float | int:
     """A number > 0 (``positive``) or >= 0: :func:`vecsketch._checks.require_number`, kept under
     this name for the sketcher's own checks."""
     return require_number(name, v, minimum=0, exclusive_min=positive)
+
+
+def new_stroke_length(config: SketchConfig, height: int, width: int) -> float:
+    """A new stroke's length in pixels: ``stroke_length`` of the canvas's longer side (contour
+    strokes), or the typical span of the paper's three random-walk steps (``6 init_step``).
+
+    Example:
+        >>> from vecsketch import SketchConfig
+        >>> from vecsketch.config import new_stroke_length
+        >>> round(new_stroke_length(SketchConfig(), 100, 200), 6)     # 0.08 x 200 px
+        16.0
+    """
+    side = max(height, width)
+    return config.stroke_length * side if config.init == "contours" else 6 * config.init_step * side

@@ -21,6 +21,8 @@ from typing import Any
 
 import torch
 
+from vecsketch.config import new_stroke_length
+
 __all__ = ["InitialStrokes", "initial_strokes", "new_stroke_length"]
 
 
@@ -38,20 +40,6 @@ class InitialStrokes:
     points: torch.Tensor
     widths: torch.Tensor
     source: tuple[torch.Tensor, torch.Tensor] | None
-
-
-def new_stroke_length(config: Any, height: int, width: int) -> float:
-    """A new stroke's length in pixels: ``stroke_length`` of the canvas's longer side (contour
-    strokes), or the typical span of the paper's three random-walk steps (``6 init_step``).
-
-    Example:
-        >>> from vecsketch import SketchConfig
-        >>> from vecsketch.init.initial import new_stroke_length
-        >>> round(new_stroke_length(SketchConfig(), 100, 200), 6)     # 0.08 x 200 px
-        16.0
-    """
-    side = max(height, width)
-    return config.stroke_length * side if config.init == "contours" else 6 * config.init_step * side
 
 
 def initial_strokes(

@@ -239,8 +239,8 @@ class ReanchorPolicy:
         return step > 0 and step % c.reanchor_every == 0 and step <= c.reanchor_until * total
 
     def __call__(self, points, opt, step: int, total: int, g: torch.Generator) -> int:
+        from vecsketch.config import new_stroke_length
         from vecsketch.imaging import ink
-        from vecsketch.init.initial import new_stroke_length
         from vecsketch.raster import render_strokes
 
         if not self.is_due(self.config, step, total):

@@ -215,7 +215,7 @@ def loss_terms(
         >>> sorted(terms)
         ['shape']
     """
-    from vecsketch.init.initial import new_stroke_length
+    from vecsketch.config import new_stroke_length
     from vecsketch.losses.anchor import AnchorLoss
     from vecsketch.losses.atlas import ConsistencyLoss
     from vecsketch.losses.motion import MotionConsistencyLoss
