@@ -11,14 +11,18 @@ on their output folders before writing.
         cv2.imwrite(str(tmp), image)
     write_text_atomic("out/page.html", html)
     write_bytes_atomic("out/data.bin", payload)
+
+:func:`on_written` lets a caller see every file written so (``vecsketch.outputs`` keeps the
+output manifest with it).
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 __all__ = [
@@ -27,11 +31,18 @@ __all__ = [
     "write_text_atomic",
     "write_bytes_atomic",
     "clean_stale_temporaries",
+    "on_written",
 ]
 
 #: Part of every temporary name: ``.{stem}.vstmp{pid}{suffix}`` (the suffix stays last because
 #: some writers, OpenCV and Pillow among them, choose the format from it).
 TEMP_MARKER = ".vstmp"
+
+# The callback of the innermost on_written block (a context variable: each thread or task has its
+# own, so a recorder never sees another run's files).
+_on_written: contextvars.ContextVar[Callable[[Path, Path], None] | None] = contextvars.ContextVar(
+    "vecsketch_atomic_on_written", default=None
+)
 
 
 def _temporary_name(path: Path) -> Path:
@@ -74,11 +85,41 @@ def atomic_target(path: str | os.PathLike) -> Iterator[Path]:
         if not tmp.is_file():
             raise FileNotFoundError(f"nothing was written for {path} (expected {tmp.name})")
         _fsync_file(tmp)
+        _notify(path, tmp)
         os.replace(tmp, path)
         _fsync_dir(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _notify(path: Path, tmp: Path) -> None:
+    callback = _on_written.get()
+    if callback is not None:
+        callback(path, tmp)
+
+
+@contextlib.contextmanager
+def on_written(callback: Callable[[Path, Path], None]) -> Iterator[None]:
+    """While the block runs, call ``callback(path, content)`` for every file written atomically.
+
+    ``content`` is the complete temporary file that is about to be renamed over ``path``: the
+    call comes just before the rename, so what the callback records about it (its checksum, say)
+    is in place before the file is; a callback that raises abandons the write (``path`` is left
+    as it was). Blocks nest: the outer blocks' callbacks are called too, outermost first.
+    """
+    outer = _on_written.get()
+
+    def both(path: Path, content: Path) -> None:
+        if outer is not None:
+            outer(path, content)
+        callback(path, content)
+
+    token = _on_written.set(both)
+    try:
+        yield
+    finally:
+        _on_written.reset(token)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:

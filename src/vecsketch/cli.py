@@ -8,8 +8,11 @@
 
 The defaults shown are :class:`~vecsketch.SketchConfig`'s. Every input is checked before any
 training starts. An ``--out`` folder that holds an earlier run is refused unless ``--resume``
-continues it or ``--force`` replaces it (``--force`` removes only the files vecsketch writes), so
-after a run the folder holds exactly what that run wrote (beside any files of the user's).
+continues it or ``--force`` replaces it, so after a run the folder holds exactly what that run
+wrote (beside any files of the user's). What a run wrote is listed, with checksums, in
+``--out/vecsketch-manifest.json`` (:mod:`vecsketch.outputs`): ``--force`` removes only those
+files, unchanged; a run never writes through a symbolic link in ``--out``, never overwrites one
+of its own inputs, and holds a lock on ``--out`` so that a second run there stops at once.
 
 A clip longer than ``--chunk-frames`` is sketched in overlapping chunks
 (:func:`vecsketch.long_clip.sketch_long_clip`): a line per chunk, checkpoints per chunk in
@@ -27,8 +30,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
-import re
 import signal
 import sys
 import threading
@@ -117,8 +120,10 @@ def _add_out_options(p: argparse.ArgumentParser, *, resumable: bool) -> None:
         g.add_argument("--resume", action="store_true",
                        help="continue the run in --out (after Ctrl-C, SIGTERM or a crash)")  # fmt: skip
     g.add_argument("--force", action="store_true",
-                   help="replace the earlier run in --out: removes the files vecsketch wrote "
-                   "there (never other files)")  # fmt: skip
+                   help="replace the earlier run in --out: removes the files its manifest "
+                   "(vecsketch-manifest.json) lists that are unchanged since; never other "
+                   "files, never through a symbolic link, never this run's inputs, and it "
+                   "refuses when a file with a name vecsketch writes is not its own")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -283,83 +288,178 @@ def _setup_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-# What the commands write into --out, by name relative to it: files, and folders with the names
-# of the files written there (anything else in --out is the user's and is never removed).
-_OUTPUT_FILES = (
-    "sketch.npz", "sketch.svg", "sketch.mp4", "sketch.webm", "sketch.gif",
-    "input.mp4", "input.webm", "input.gif", "overlay.mp4", "overlay.webm", "overlay.gif",
-    "preview.png", "index.html", "atlas.pt", "on_background.mp4", "on_background.gif",
-)  # fmt: skip
-_OUTPUT_FOLDERS = {
-    "svg": (r"frame_\d+\.svg",),
-    "png": (r"frame_\d+\.png",),
-    "on_background": (r"frame_\d+\.png",),
-    "atlas": (r"(reconstruction|comparison|alpha)\.mp4", r"atlas_(foreground|background|foreground_used)\.png",
-              r"frame_\d+_(reconstruction|alpha)\.png", r"psnr\.json"),
-    "checkpoints": (r"sketch\.pt", r"atlas\.pt", r"atlas_training/atlas_train\.pt", r"chunks\.json",
-                    r"chunk_\d+/(sketch|atlas|result)\.pt", r"chunk_\d+/atlas_training/atlas_train\.pt"),
-}  # fmt: skip
-_CHECKPOINTS = "checkpoints"
+# What the commands write into --out lives in vecsketch.outputs (the names, the manifest of what
+# a run wrote, the lock); these are the CLI's views of it. The names stay importable here.
+_CHECKPOINTS = "checkpoints"  # vecsketch.outputs.CHECKPOINTS
 _PROBE = ".vecsketch-write-probe"
+# What the running command holds on its --out until it ends (see _one_run_per_folder): the
+# ExitStack that releases the lock and stops the recorder, and the live manifest.
+_held: dict = {}
+
+
+def _one_run_per_folder(command):
+    """Run ``command`` holding what its :func:`_prepare_out` takes (the lock on ``--out``, the
+    manifest's recorder) until it returns or raises."""
+
+    @functools.wraps(command)
+    def run(args) -> int:
+        outer = dict(_held)
+        with contextlib.ExitStack() as stack:
+            _held.clear()
+            _held["stack"] = stack
+            try:
+                return command(args)
+            finally:
+                _held.clear()
+                _held.update(outer)
+
+    return run
 
 
 def _run_outputs(out: Path) -> list[Path]:
-    """The files of an earlier vecsketch run in ``out`` (by the names the commands write)."""
-    found = [out / name for name in _OUTPUT_FILES if (out / name).is_file()]
-    for folder, patterns in _OUTPUT_FOLDERS.items():
-        if not (out / folder).is_dir():
-            continue
-        rx = re.compile("|".join(f"(?:{p})" for p in patterns))
-        for p in sorted((out / folder).rglob("*")):
-            if p.is_file() and rx.fullmatch(p.relative_to(out / folder).as_posix()):
-                found.append(p)
-    return found
+    """The files of an earlier vecsketch run in ``out``: those its manifest lists, unchanged
+    (and the manifest), or, in a folder from before manifests, those with the names it writes."""
+    from vecsketch.outputs import survey
+
+    return [out / rel for rel in survey(out).ours]
 
 
 def _remove_run_outputs(out: Path, *, keep_checkpoints: bool, inputs=()) -> None:
-    """Remove what an earlier run wrote into ``out`` (and the folders it leaves empty), except
-    the files this run reads (``inputs``: e.g. ``--atlas out/atlas.pt``)."""
-    keep = [Path(p).resolve() for p in inputs if p]
-    for p in _run_outputs(out):
-        if keep_checkpoints and p.relative_to(out).parts[0] == _CHECKPOINTS:
-            continue
-        r = p.resolve()
-        if any(r == k or k in r.parents for k in keep):
-            continue
-        p.unlink()
-    for folder in _OUTPUT_FOLDERS:
-        if keep_checkpoints and folder == _CHECKPOINTS:
-            continue
-        root = out / folder
-        if root.is_dir():
-            for d in sorted((p for p in root.rglob("*") if p.is_dir()), reverse=True) + [root]:
-                with contextlib.suppress(OSError):  # a folder that still holds user files stays
-                    d.rmdir()
+    """Remove what earlier runs wrote into ``out`` and is unchanged since (the manifest says
+    which), and the output folders left empty; never a file this run reads (``inputs``), one
+    that changed, or anything reached through a symbolic link."""
+    from vecsketch.outputs import CHECKPOINTS, Manifest, survey
+
+    manifest = _held.get("manifest")
+    if manifest is None or manifest.root != out:  # not in a command: the folder's own manifest
+        found = survey(out)
+        manifest = found.manifest
+        if manifest is None:
+            manifest = Manifest(out)
+            for rel in found.ours:
+                manifest.record(rel)
+    keep = {Path(p).resolve() for p in inputs if p}
+
+    def select(rel: str) -> bool:
+        if keep_checkpoints and rel.split("/")[0] == CHECKPOINTS:
+            return False
+        return (out / rel).resolve() not in keep
+
+    manifest.remove_unchanged(select)
+
+
+def _few(paths: list[str], limit: int = 4) -> str:
+    shown = ", ".join(paths[:limit])
+    return shown + (f" and {len(paths) - limit} more" if len(paths) > limit else "")
+
+
+def _inputs(args) -> dict:
+    """The files a command reads, by how the user named them (never written or removed)."""
+    sketch = getattr(args, "command", None) == "sketch"
+    names = {"sketch": "the sketch", "input": "the clip" if sketch else "--input",
+             "masks": "--masks", "atlas": "--atlas", "background": "--background"}  # fmt: skip
+    return {label: getattr(args, name) for name, label in names.items()
+            if getattr(args, name, None)}  # fmt: skip
+
+
+def _lock_out(out: Path, lead: bool) -> None:
+    """Take the lock on ``out`` for the running command (rank 0 alone under torchrun; the other
+    ranks learn whether it could)."""
+    from vecsketch.outputs import FolderInUse, FolderLock, describe_holder
+
+    failure = None
+    if lead:
+        lock = FolderLock(out)
+        try:
+            _held["stack"].enter_context(lock)
+        except FolderInUse as exc:
+            failure = (f"--out {out} is in use by another vecsketch run ({describe_holder(exc.holder)}); "
+                       "wait for it to end, or choose another --out")  # fmt: skip
+        except OSError as exc:
+            failure = f"--out {out}: cannot lock it ({lock.path.name}: {exc.strerror or exc})"
+        if failure is None and lock.taken_over is not None:
+            print(f"vecsketch: taking over --out {out} from the run that left its lock "
+                  f"({describe_holder(lock.taken_over)}), which no longer runs", file=sys.stderr)  # fmt: skip
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        said = [failure]
+        dist.broadcast_object_list(said, src=0)
+        if not lead and said[0] is not None:
+            failure = said[0]
+    if failure is not None:
+        raise CliError(failure)
 
 
 def _prepare_out(path: str, *, resume: bool = False, force: bool = False,
-                 resumable: bool = True) -> Path:  # fmt: skip
-    """Create ``--out`` and prove it is writable (through the atomic writer, as every output);
-    refuse one that holds an earlier run unless ``--resume`` or ``--force`` says what to do.
+                 resumable: bool = True, inputs: dict | None = None) -> Path:  # fmt: skip
+    """Create ``--out``, lock it for the running command and prove it is writable (through the
+    atomic writer, as every output); refuse one where this run would lose a file: an input of
+    this run where it writes (``inputs``: {option: path}), a symbolic link where it writes, a
+    file with one of its names that vecsketch did not write (or that changed since), or an
+    earlier run unless ``--resume`` or ``--force`` says what to do. Then every file written
+    into it is recorded in its manifest (vecsketch.outputs) until the command ends.
 
     Nothing is removed here: ``--force`` removes the earlier run once every input is checked.
     """
     from vecsketch.atomic import clean_stale_temporaries, write_bytes_atomic
+    from vecsketch.distributed import is_main_process
+    from vecsketch.outputs import input_clashes, recording, survey
 
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} is a file, not a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"--out {out} is not writable: {exc.strerror or exc}") from None
+    lead = is_main_process("auto")
+    in_command = "stack" in _held  # a bare call (no command running) takes no lock
+    if in_command:
+        _lock_out(out, lead)
+    try:
         # One probe name per process: under torchrun every rank probes the same folder at once.
         write_bytes_atomic(out / f"{_PROBE}-{os.getpid()}-{uuid.uuid4().hex[:8]}", b"").unlink()
     except OSError as exc:
         raise CliError(f"--out {out} is not writable: {exc.strerror or exc}") from None
+    try:
+        found = survey(out)
+    except ValueError as exc:
+        raise CliError(f"--out {out}: {exc}; remove it to fall back on the names vecsketch "
+                       "writes, or choose another --out") from None  # fmt: skip
+    links = found.links
+    if links:
+        target = os.readlink(out / links[0])
+        raise CliError(f"--out {out}: {links[0]} is a symbolic link (to {target}"
+                       + (f"; {len(links) - 1} more links" if len(links) > 1 else "")
+                       + "); vecsketch never writes or removes through a link there: remove "
+                       "the link or choose another --out")  # fmt: skip
+    clashes = input_clashes(out, {k: v for k, v in (inputs or {}).items() if v}, found.manifest)
+    if clashes:
+        name, rel = clashes[0]
+        where = "is --out itself" if rel == "./" else f"lies in --out {out} as {rel}"
+        what = "a folder this run writes into" if rel.endswith("/") else "a file this run writes"
+        more = [r for n, r in clashes[1:] if n == name]
+        raise CliError(f"{name} {inputs[name]} {where}" + ("" if rel == "./" else f", {what}")
+                       + (f" (and {len(more)} more of its files)" if more else "")
+                       + "; vecsketch never overwrites or removes its own inputs: choose another "
+                       "--out")  # fmt: skip
+    if found.foreign:
+        listed = found.manifest is not None
+        what = [rel + (" (changed since vecsketch wrote it)"
+                       if listed and rel in found.manifest else "") for rel in found.foreign]  # fmt: skip
+        raise CliError(f"--out {out} holds files with names vecsketch writes that are not its "
+                       f"own: {_few(what)}; vecsketch never removes or overwrites them"
+                       + (" (not with --force either)" if force else "")
+                       + ": move them away or choose another --out")  # fmt: skip
     clean_stale_temporaries(out)
-    if not (resume or force) and _run_outputs(out):
+    if not (resume or force) and found.earlier_run:
         hint = "use --resume to continue it or --force to replace it" if resumable else (
             "use --force to replace it")  # fmt: skip
         raise CliError(f"--out {out} holds an earlier run; {hint}")
+    if in_command and lead:
+        adopt = found.ours if found.legacy else ()  # a run from before manifests: ours by name
+        _held["manifest"] = _held["stack"].enter_context(recording(out, adopt=adopt))
     return out
 
 
@@ -542,13 +642,14 @@ def _sketcher(cfg):
     return sketcher
 
 
+@_one_run_per_folder
 def cmd_sketch(args) -> int:
     from vecsketch import SketchConfig
     from vecsketch.video import Clip
 
     _setup_threads(args.threads)
     t0 = time.perf_counter()
-    out = _prepare_out(args.out, resume=args.resume, force=args.force)
+    out = _prepare_out(args.out, resume=args.resume, force=args.force, inputs=_inputs(args))
     _check_device(args.device)
     if args.atlas and args.frame_wise:
         raise CliError("--atlas is not used by --frame-wise (the baseline has no atlas)")
@@ -608,7 +709,7 @@ def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) ->
     from vecsketch.distributed import is_main_process
 
     lead = is_main_process("auto")
-    inputs = [getattr(args, name, None) for name in ("input", "masks", "atlas", "background")]
+    inputs = _inputs(args).values()
     if args.force and lead:
         _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
     _barrier()
@@ -660,6 +761,7 @@ _LONG_NOTE = (
 )
 
 
+@_one_run_per_folder
 def cmd_demo(args) -> int:
     from vecsketch import SketchConfig
     from vecsketch.data import synthetic_clip
@@ -710,16 +812,13 @@ def cmd_render(args) -> int:
     return 0
 
 
+@_one_run_per_folder
 def cmd_apply(args) -> int:
     from vecsketch import SketchVideo
     from vecsketch.long_clip import DEFAULT_CHUNK_FRAMES
 
-    out = _prepare_out(args.out, force=args.force, resumable=False)
-    sketch = Path(args.sketch)
-    if sketch.is_file() and sketch.resolve() == (out / "sketch.npz").resolve():
-        raise CliError(f"{sketch} lies in --out {out}, where apply writes its own sketch.npz: "
-                       "choose another --out")  # fmt: skip
-    video = SketchVideo.load(sketch)
+    out = _prepare_out(args.out, force=args.force, resumable=False, inputs=_inputs(args))
+    video = SketchVideo.load(Path(args.sketch))
     # A long sketch is exported a chunk of frames at a time, as 'sketch' exports it.
     long = video.num_frames > DEFAULT_CHUNK_FRAMES
     clip = None
@@ -736,8 +835,7 @@ def cmd_apply(args) -> int:
         if hasattr(background, "close"):
             stack.enter_context(background)
         if args.force:
-            inputs = [args.sketch, args.input, args.masks, args.background]
-            _remove_run_outputs(out, keep_checkpoints=False, inputs=inputs)
+            _remove_run_outputs(out, keep_checkpoints=False, inputs=_inputs(args).values())
         if long:
             paths = _export_streamed(video, out, clip, background, False, DEFAULT_CHUNK_FRAMES)
         else:

@@ -46,6 +46,7 @@ import torch
 from vecsketch._checks import describe, require_positive_int
 from vecsketch.atomic import write_text_atomic
 from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+from vecsketch.outputs import PLAN_FILE, RESULT_FILE, chunk_checkpoints
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.sketcher import _RESUMABLE, SketchConfig, StrokeAnchor, VideoSketcher
 from vecsketch.video import Clip, ClipReader
@@ -67,11 +68,11 @@ DEFAULT_OVERLAP = 8
 #: a smooth cross-fade from one to the other.
 STITCH_MODES = ("next", "previous", "blend")
 
-_PLAN_FILE = "chunks.json"
-_RESULT_FILE = "result.pt"
+# What a chunk's folder holds is vecsketch.outputs.CHUNK_FILES (a fresh run removes exactly
+# those, never other files).
+_PLAN_FILE = PLAN_FILE
+_RESULT_FILE = RESULT_FILE
 _RESULT_FORMAT = "vecsketch.long_clip.chunk/1"
-# What a chunk's folder holds (a fresh run removes exactly these, never other files).
-_CHUNK_FILES = ("sketch.pt", "atlas.pt", "atlas_training/atlas_train.pt", _RESULT_FILE)
 
 
 def chunk_folder(checkpoint_dir: str | os.PathLike, index: int) -> Path:
@@ -289,11 +290,8 @@ def _check_plan(ckdir: Path, plan_doc: dict[str, Any]) -> None:
 def _clear(ckdir: Path) -> None:
     """A fresh run: remove what an earlier run left in the chunk folders (our files only), so
     that a later resume cannot pick up an older run's chunks."""
-    for folder in sorted(ckdir.glob("chunk_[0-9][0-9][0-9]")):
-        for name in _CHUNK_FILES:
-            p = folder / name
-            if p.is_file():
-                p.unlink()
+    for p in chunk_checkpoints(ckdir):  # never through a symbolic link
+        p.unlink()
 
 
 def _kept(clip: Clip, start: int) -> Clip:

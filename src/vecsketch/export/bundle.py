@@ -1,6 +1,7 @@
 """``export_all``: every output format of a sketch video into one folder.
 
-Layout of ``out_dir`` (keys of the returned dict in brackets)::
+Layout of ``out_dir`` (keys of the returned dict in brackets; the names are
+:data:`vecsketch.outputs.EXPORT_NAMES`, the one list of what vecsketch writes)::
 
     sketch.npz        [npz]         the SketchVideo itself, lossless (fills in its meta)
     sketch.svg        [svg]         animated SVG (SMIL), plays in browsers
@@ -48,6 +49,7 @@ from vecsketch.export.previews import (
     write_webm,
 )
 from vecsketch.export.render import render
+from vecsketch.outputs import EXPORT_NAMES
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip, write_image
 
@@ -132,34 +134,37 @@ def export_all(
         sketch = render(video, scale=scale) if {"png", *movies} & set(fmts) else None
         for f in fmts:
             if f == "npz":
-                step("npz", video.save, out_dir / "sketch.npz")
+                step("npz", video.save, out_dir / EXPORT_NAMES["npz"])
             elif f == "svg":
-                step("svg", animated_svg, video, out_dir / "sketch.svg")
+                step("svg", animated_svg, video, out_dir / EXPORT_NAMES["svg"])
             elif f == "svg_frames":
                 bar.set_postfix_str(f)
-                frame_svgs(video, out_dir / "svg")
-                out["svg_frames"] = out_dir / "svg"
+                frame_svgs(video, out_dir / EXPORT_NAMES["svg_frames"])
+                out["svg_frames"] = out_dir / EXPORT_NAMES["svg_frames"]
                 bar.update()
             elif f == "png":
                 bar.set_postfix_str(f)
-                write_png_frames(sketch, out_dir / "png")
-                out["png"] = out_dir / "png"
+                write_png_frames(sketch, out_dir / EXPORT_NAMES["png"])
+                out["png"] = out_dir / EXPORT_NAMES["png"]
                 bar.update()
             elif f in _MOVIES:
-                step(f, _MOVIES[f], sketch, out_dir / f"sketch.{f}", fps=video.fps)
+                step(f, _MOVIES[f], sketch, out_dir / EXPORT_NAMES[f], fps=video.fps)
 
         if frames is not None:
             for f in movies:
-                step(f"input_{f}", _MOVIES[f], frames, out_dir / f"input.{f}", fps=video.fps)
+                step(f"input_{f}", _MOVIES[f], frames, out_dir / EXPORT_NAMES[f"input_{f}"],
+                     fps=video.fps)  # fmt: skip
             for f in movies:
-                step(f"overlay_{f}", _MOVIES[f], over, out_dir / f"overlay.{f}", fps=video.fps)
+                step(f"overlay_{f}", _MOVIES[f], over, out_dir / EXPORT_NAMES[f"overlay_{f}"],
+                     fps=video.fps)  # fmt: skip
         if "preview" in fmts:
-            step("preview", write_image, out_dir / "preview.png",
+            step("preview", write_image, out_dir / EXPORT_NAMES["preview"],
                  contact_sheet(video, frames).clamp(0, 1))  # fmt: skip
         if "html" in fmts:
             original = _page_media(out, "input") if frames is not None else None
             overlay = _page_media(out, "overlay") if frames is not None else None
-            step("html", html_page, out_dir, original=original, overlay=overlay, video=video)
+            step("html", html_page, out_dir, original=original, overlay=overlay, video=video,
+                 filename=EXPORT_NAMES["html"])  # fmt: skip
     return out
 
 
@@ -235,18 +240,18 @@ def export_streamed(
     out: dict[str, Path] = {}
     for f in fmts:  # the vector outputs hold the whole (small) video
         if f == "npz":
-            out["npz"] = video.save(out_dir / "sketch.npz")
+            out["npz"] = video.save(out_dir / EXPORT_NAMES["npz"])
         elif f == "svg":
-            out["svg"] = animated_svg(video, out_dir / "sketch.svg")
+            out["svg"] = animated_svg(video, out_dir / EXPORT_NAMES["svg"])
         elif f == "svg_frames":
-            frame_svgs(video, out_dir / "svg")
-            out["svg_frames"] = out_dir / "svg"
+            frame_svgs(video, out_dir / EXPORT_NAMES["svg_frames"])
+            out["svg_frames"] = out_dir / EXPORT_NAMES["svg_frames"]
     writers: dict[str, MovieWriter] = {}
     for f in movies:
-        writers[f] = MovieWriter(out_dir / f"sketch.{f}", fps=video.fps)
+        writers[f] = MovieWriter(out_dir / EXPORT_NAMES[f], fps=video.fps)
         if frames is not None:
-            writers[f"input_{f}"] = MovieWriter(out_dir / f"input.{f}", fps=video.fps)
-            writers[f"overlay_{f}"] = MovieWriter(out_dir / f"overlay.{f}", fps=video.fps)
+            for p in ("input", "overlay"):
+                writers[f"{p}_{f}"] = MovieWriter(out_dir / EXPORT_NAMES[f"{p}_{f}"], fps=video.fps)
     try:
         starts = range(0, T, chunk) if (writers or "png" in fmts) else range(0)
         for a in tqdm(starts, desc="export", unit="chunk", disable=not progress):
@@ -254,7 +259,7 @@ def export_streamed(
             part = _part(video, slice(a, b))
             sketch = render(part, scale=scale)
             if "png" in fmts:
-                write_png_frames(sketch, out_dir / "png", first=a, total=T)
+                write_png_frames(sketch, out_dir / EXPORT_NAMES["png"], first=a, total=T)
             for f in movies:
                 writers[f].write(sketch)
             if frames is not None and movies:
@@ -271,15 +276,16 @@ def export_streamed(
             w.__exit__(RuntimeError, RuntimeError("export failed"), None)
         raise
     if "png" in fmts:
-        out["png"] = out_dir / "png"
+        out["png"] = out_dir / EXPORT_NAMES["png"]
     if "preview" in fmts:
         k = min(3, T)  # contact_sheet's default rows, the same frames
         idx = sorted({round(i * (T - 1) / max(k - 1, 1)) for i in range(k)})
         pics = torch.cat([read(i, i + 1) for i in idx]) if frames is not None else None
-        out["preview"] = write_image(out_dir / "preview.png",
+        out["preview"] = write_image(out_dir / EXPORT_NAMES["preview"],
                                      contact_sheet(_part(video, idx), pics).clamp(0, 1))  # fmt: skip
     if "html" in fmts:
         original = _page_media(out, "input") if frames is not None else None
         overlay = _page_media(out, "overlay") if frames is not None else None
-        out["html"] = html_page(out_dir, original=original, overlay=overlay, video=video)
+        out["html"] = html_page(out_dir, original=original, overlay=overlay, video=video,
+                                filename=EXPORT_NAMES["html"])  # fmt: skip
     return out
