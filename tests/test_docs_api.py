@@ -24,6 +24,7 @@ MODULES = (
     "vecsketch.losses", "vecsketch.init", "vecsketch.visibility", "vecsketch.export",
     "vecsketch.metrics", "vecsketch.data", "vecsketch.distributed", "vecsketch.long_clip",
     "vecsketch.atomic", "vecsketch.checkpoint", "vecsketch.interrupt", "vecsketch.sketch_video",
+    "vecsketch.outputs",
 )  # fmt: skip
 
 _RUNNER = r"""

@@ -510,7 +510,8 @@ def survey(folder: str | os.PathLike) -> Survey:
     if manifest is None:
         legacy = any(rel in ("sketch.npz", "atlas.pt") or rel.startswith(f"{CHECKPOINTS}/")
                      for rel in named)  # fmt: skip
-        return Survey(folder, None, named if legacy else [], [] if legacy else named, links, legacy)
+        foreign = [] if legacy else sorted(named)
+        return Survey(folder, None, named if legacy else [], foreign, sorted(links), legacy)
     ours, foreign = [], []
     for rec in manifest:
         s = manifest.status(rec.path)
@@ -522,7 +523,7 @@ def survey(folder: str | os.PathLike) -> Survey:
             links.append(rec.path)
     ours.append(MANIFEST_NAME)
     foreign += [rel for rel in named if rel not in manifest and rel != MANIFEST_NAME]
-    return Survey(folder, manifest, ours, foreign, links, False)
+    return Survey(folder, manifest, ours, sorted(foreign), sorted(links), False)
 
 
 def input_clashes(
