@@ -425,3 +425,61 @@ def test_folder_lock_in_the_library(tmp_path):
         assert lock.held and lock.taken_over is None
         assert json.loads(lock.path.read_text())["pid"] == os.getpid()
     assert not lock.held and not lock.path.exists()
+
+
+def _rank_prepares(rank: int, port: int, out: str, holder_pid: int | None, results) -> None:
+    import torch.distributed as dist
+
+    from vecsketch import cli
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
+                            world_size=2)  # fmt: skip
+    try:
+
+        @cli._one_run_per_folder
+        def command(args) -> str:
+            cli._prepare_out(out, force=True)
+            dist.barrier()  # both ranks are past the lock before either reads it
+            lock = Path(out) / LOCK_NAME
+            pid = json.loads(lock.read_text())["pid"] if lock.exists() else None
+            dist.barrier()  # ... and both have read it
+            return pid
+
+        try:
+            results.put((rank, "ok", command(None), os.getpid()))
+        except cli.CliError as exc:
+            results.put((rank, "refused", str(exc), os.getpid()))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("busy", [False, True])
+def test_under_torchrun_rank_0_alone_takes_the_lock_and_every_rank_learns_the_answer(tmp_path,
+                                                                                     busy):  # fmt: skip
+    import multiprocessing as mp
+    import socket
+
+    from spawned import run_spawned
+
+    out = tmp_path / "o"
+    out.mkdir()
+    proc = _holder(out) if busy else None
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    try:
+        run_spawned(_rank_prepares, [(r, port, str(out), None, results) for r in range(2)],
+                    timeout=120, context=ctx)  # fmt: skip
+    finally:
+        if proc is not None:
+            proc.stdin.close()
+            proc.wait(timeout=60)
+    got = dict((r, (kind, value, pid)) for r, kind, value, pid in (results.get() for _ in range(2)))
+    if busy:  # both ranks stop with the holder's pid, neither hangs
+        for r in range(2):
+            assert got[r][0] == "refused" and f"pid {proc.pid}, started" in got[r][1], got[r]
+    else:  # rank 0's pid is in the lock file, which both ranks saw
+        assert got[0] == ("ok", got[0][2], got[0][2]) and got[1][:2] == ("ok", got[0][2])
+    assert not (out / LOCK_NAME).exists()
