@@ -483,3 +483,14 @@ def test_under_torchrun_rank_0_alone_takes_the_lock_and_every_rank_learns_the_an
     else:  # rank 0's pid is in the lock file, which both ranks saw
         assert got[0] == ("ok", got[0][2], got[0][2]) and got[1][:2] == ("ok", got[0][2])
     assert not (out / LOCK_NAME).exists()
+
+
+def test_a_symlinked_lock_file_is_refused_and_its_target_untouched(tmp_path, sketches, capsys):
+    out, target = tmp_path / "o", tmp_path / "precious.txt"
+    out.mkdir()
+    target.write_text("precious")
+    (out / LOCK_NAME).symlink_to(target)
+    assert _apply(sketches[0], out) == 2
+    assert f"{LOCK_NAME} is a symbolic link" in _error(capsys, "apply")
+    assert target.read_text() == "precious" and (out / LOCK_NAME).is_symlink()
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]

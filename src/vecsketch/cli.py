@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import functools
 import os
 import signal
@@ -289,7 +290,7 @@ def _setup_threads(n: int) -> None:
 
 
 # What the commands write into --out lives in vecsketch.outputs (the names, the manifest of what
-# a run wrote, the lock); these are the CLI's views of it. The names stay importable here.
+# a run wrote, the lock); the functions below are the CLI's use of it.
 _CHECKPOINTS = "checkpoints"  # vecsketch.outputs.CHECKPOINTS
 _PROBE = ".vecsketch-write-probe"
 # What the running command holds on its --out until it ends (see _one_run_per_folder): the
@@ -376,7 +377,11 @@ def _lock_out(out: Path, lead: bool) -> None:
             failure = (f"--out {out} is in use by another vecsketch run ({describe_holder(exc.holder)}); "
                        "wait for it to end, or choose another --out")  # fmt: skip
         except OSError as exc:
-            failure = f"--out {out}: cannot lock it ({lock.path.name}: {exc.strerror or exc})"
+            if exc.errno == errno.ELOOP:  # O_NOFOLLOW met a link
+                failure = (f"--out {out}: {lock.path.name} is a symbolic link; vecsketch never "
+                           "writes through a link there: remove it")  # fmt: skip
+            else:
+                failure = f"--out {out} is not writable: {exc.strerror or exc}"
         if failure is None and lock.taken_over is not None:
             print(f"vecsketch: taking over --out {out} from the run that left its lock "
                   f"({describe_holder(lock.taken_over)}), which no longer runs", file=sys.stderr)  # fmt: skip
