@@ -4,7 +4,7 @@
     python examples/app_recolor.py --docs          # also docs/images/app_recolor.png
 
 The sketch is a stand-in that follows the synthetic clip's object exactly
-(``vecsketch.export.demo.demo_sketch``). ``recolor`` only touches ``colors``: a 3-component
+(``vecsketch.data.demo_sketch``). ``recolor`` only touches ``colors``: a 3-component
 colour keeps every stroke's opacity, 4 components set it. Writes the recoloured animated SVGs
 and a picture: original | one colour | a colour per stroke, for three frames (rows).
 """
@@ -21,8 +21,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from vecsketch import export  # noqa: E402
-from vecsketch.data import synthetic_clip  # noqa: E402
-from vecsketch.export.demo import demo_sketch  # noqa: E402
+from vecsketch.data import demo_sketch, synthetic_clip  # noqa: E402
 from vecsketch.video import write_image  # noqa: E402
 
 

@@ -21,8 +21,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from vecsketch import export  # noqa: E402
-from vecsketch.data import synthetic_clip  # noqa: E402
-from vecsketch.export.demo import demo_sketch  # noqa: E402
+from vecsketch.data import demo_sketch, synthetic_clip  # noqa: E402
 from vecsketch.video import write_image  # noqa: E402
 
 

@@ -31,6 +31,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from vecsketch import SketchVideo, render_strokes  # noqa: E402
+from vecsketch.contours import contour_map  # noqa: E402
 from vecsketch.export import animated_svg  # noqa: E402
 from vecsketch.flow import compute_flow  # noqa: E402
 from vecsketch.init import (  # noqa: E402
@@ -49,7 +50,6 @@ from vecsketch.losses import (  # noqa: E402
     backward_step,
     distance_to_region,
 )
-from vecsketch.losses.structure import contour_map  # noqa: E402
 from vecsketch.metrics import evaluate, format_table, motion_from_flow  # noqa: E402
 from vecsketch.video import write_image  # noqa: E402
 from vecsketch.visibility import stroke_visibility  # noqa: E402

@@ -156,8 +156,7 @@ def test_export_all_page_plays_from_file_url(tmp_path):
         pytest.skip("no chromium binary on PATH (apt-get install chromium)")
     from PIL import Image
 
-    from vecsketch.data import synthetic_clip
-    from vecsketch.export.demo import demo_sketch
+    from vecsketch.data import demo_sketch, synthetic_clip
 
     clip = synthetic_clip(frames=4, size=64, seed=0)
     video = E.fill_closed(demo_sketch(clip), (1.0, 0.8, 0.2))
@@ -345,8 +344,7 @@ def test_viewer_page_drives_every_panel_from_one_clock(tmp_path):
     chromium = _chromium()
     if chromium is None:
         pytest.skip("no chromium binary on PATH (apt-get install chromium)")
-    from vecsketch.data import synthetic_clip
-    from vecsketch.export.demo import demo_sketch
+    from vecsketch.data import demo_sketch, synthetic_clip
     from vecsketch.export.previews import mp4_codec
 
     clip = synthetic_clip(frames=VT, size=VSIZE, seed=0)

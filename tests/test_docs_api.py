@@ -20,11 +20,12 @@ BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
 #: The public modules: each one's ``__all__`` is its API.
 MODULES = (
     "vecsketch", "vecsketch.bezier", "vecsketch.raster", "vecsketch.svg", "vecsketch.color",
-    "vecsketch.imaging", "vecsketch.video", "vecsketch.flow", "vecsketch.atlas", "vecsketch.clip",
-    "vecsketch.losses", "vecsketch.init", "vecsketch.visibility", "vecsketch.export",
-    "vecsketch.metrics", "vecsketch.data", "vecsketch.distributed", "vecsketch.long_clip",
-    "vecsketch.atomic", "vecsketch.checkpoint", "vecsketch.interrupt", "vecsketch.sketch_video",
-    "vecsketch.config", "vecsketch.sketcher", "vecsketch.phases", "vecsketch.optimize",
+    "vecsketch.imaging", "vecsketch.video", "vecsketch.flow", "vecsketch.motion", "vecsketch.atlas",
+    "vecsketch.clip", "vecsketch.contours", "vecsketch.losses", "vecsketch.init",
+    "vecsketch.visibility", "vecsketch.export", "vecsketch.metrics", "vecsketch.data",
+    "vecsketch.distributed", "vecsketch.long_clip", "vecsketch.atomic", "vecsketch.checkpoint",
+    "vecsketch.interrupt", "vecsketch.sketch_video", "vecsketch.config", "vecsketch.sketcher",
+    "vecsketch.phases", "vecsketch.optimize",
 )  # fmt: skip
 
 _RUNNER = r"""

@@ -7,8 +7,7 @@ import pytest
 import torch
 
 from vecsketch import export
-from vecsketch.data import synthetic_clip
-from vecsketch.export.demo import demo_sketch
+from vecsketch.data import demo_sketch, synthetic_clip
 from vecsketch.video import load_clip
 
 

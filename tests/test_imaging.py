@@ -143,21 +143,34 @@ def test_gradient_magnitude_by_hand_and_rejects_non_grey_images():
 
 
 def test_old_names_are_the_one_implementation():
-    from vecsketch.losses import filters, ink_map
+    from vecsketch.losses import ink_map
     from vecsketch.metrics import ink as metrics_ink
     from vecsketch.metrics import motion, region
 
     assert motion.pixel_centres is imaging.pixel_centres
-    assert filters.gaussian_blur is region.gaussian_blur is imaging.gaussian_blur
-    assert filters.gaussian_kernel1d is imaging.gaussian_kernel1d
-    assert filters.gradient_magnitude is imaging.gradient_magnitude
-    assert filters.luminance is imaging.luma
+    assert region.nearest_pixel is imaging.nearest_pixel
+    assert region.gaussian_blur is imaging.gaussian_blur
     assert ink_map is metrics_ink is region.ink is imaging.ink
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [("gaussian_blur", "gaussian_blur"), ("gaussian_kernel1d", "gaussian_kernel1d"),
+     ("gradient_magnitude", "gradient_magnitude"), ("luminance", "luma")],
+)  # fmt: skip
+def test_the_old_filters_module_warns_and_names_the_new_home(old, new):
+    from vecsketch.losses import filters
+
+    with pytest.warns(DeprecationWarning, match=rf"vecsketch\.imaging\.{new}\b"):
+        got = getattr(filters, old)
+    assert got is getattr(imaging, new)
+    with pytest.raises(AttributeError, match="no_such_filter"):
+        filters.no_such_filter  # noqa: B018
 
 
 CONCEPTS = {
     "pixel_centres", "_pixel_centres", "gaussian_kernel1d", "gaussian_blur", "luma", "luminance",
-    "ink", "ink_map", "gradient_magnitude",
+    "ink", "ink_map", "gradient_magnitude", "nearest_pixel",
 }  # fmt: skip
 
 

@@ -13,6 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from torch import nn
 
+from vecsketch.imaging import gaussian_blur
 from vecsketch.losses import (
     AugmentParams,
     CombinedLoss,
@@ -28,7 +29,6 @@ from vecsketch.losses import (
     homography_from_points,
     semantic_loss,
 )
-from vecsketch.losses.filters import gaussian_blur
 
 
 # --------------------------------------------------------------------------- stand-in towers

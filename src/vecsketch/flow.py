@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from vecsketch._checks import describe, require_float, require_tensor
+from vecsketch._opencv import require_cv2
 from vecsketch.atomic import atomic_target
 from vecsketch.imaging import luma, pixel_centres
 from vecsketch.video import Clip
@@ -58,14 +59,6 @@ class FlowField:
         return int(self.forward.shape[0])
 
 
-def _cv2():
-    try:
-        import cv2
-    except ImportError as exc:
-        raise ImportError("optical flow needs OpenCV: pip install opencv-python-headless") from exc
-    return cv2
-
-
 def default_cache_dir() -> Path:
     """``$VECSKETCH_CACHE/flow`` if set, else ``~/.cache/vecsketch/flow``."""
     base = os.environ.get(CACHE_ENV)
@@ -80,7 +73,7 @@ def _to_gray_u8(frames: torch.Tensor) -> np.ndarray:
 
 def _pair_flow(a: np.ndarray, b: np.ndarray, method: str) -> np.ndarray:
     """Flow (H, W, 2) float32 from grey frame ``a`` to ``b`` (both (H, W) uint8)."""
-    cv2 = _cv2()
+    cv2 = require_cv2("optical flow")
     if method == "dis":
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         # Finer patches and more refinement than the preset: these clips are small, and the
@@ -217,7 +210,7 @@ def compute_flow(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not threshold > 0:
         raise ValueError(f"threshold must be > 0 pixels, got {threshold}")
-    _cv2()  # fail early with the install hint
+    require_cv2("optical flow")  # fail early with the install hint
     gray = _to_gray_u8(frames)
     path = None
     if cache:

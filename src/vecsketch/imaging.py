@@ -3,7 +3,8 @@
 The one home of these building blocks; the losses, the initialisation, the metrics, the flow and
 the atlas all import them from here.
 
-- :func:`pixel_centres`: (H, W, 2) centres (x, y) = (j + 0.5, i + 0.5) of pixel (i, j).
+- :func:`pixel_centres`: (H, W, 2) centres (x, y) = (j + 0.5, i + 0.5) of pixel (i, j);
+  :func:`nearest_pixel`: the other way, the pixel that contains a point.
 - :func:`luma` / :func:`ink`: grey value of RGB images (Rec. 709 weights) and ``1 - luma``.
 - :func:`gaussian_kernel1d` / :func:`gaussian_blur`: separable Gaussian, edge-replicating borders.
 - :func:`gradient_magnitude`: central-difference gradient magnitude of a grey image.
@@ -26,6 +27,7 @@ from vecsketch._checks import describe, require_float, require_tensor
 __all__ = [
     "LUMA_WEIGHTS",
     "pixel_centres",
+    "nearest_pixel",
     "luma",
     "ink",
     "gaussian_kernel1d",
@@ -63,6 +65,20 @@ def pixel_centres(
         indexing="ij",
     )
     return torch.stack((xs, ys), dim=-1)
+
+
+def nearest_pixel(xy: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel (row, col) containing each point of ``xy`` (..., 2), and whether it is in the frame.
+
+    Pixel (i, j) covers x in [j, j+1), y in [i, i+1). Returns ``(flat index (...,) long, inside
+    (...,) bool)``; the index of a point outside the frame is clamped (use ``inside``).
+    """
+    col = torch.floor(xy[..., 0])
+    row = torch.floor(xy[..., 1])
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & torch.isfinite(xy).all(-1)
+    col = col.nan_to_num(0).clamp(0, width - 1).long()
+    row = row.nan_to_num(0).clamp(0, height - 1).long()
+    return row * width + col, inside
 
 
 def _check_images(images: object) -> torch.Tensor:

@@ -27,7 +27,11 @@ import numpy as np
 import torch
 
 from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
+from vecsketch._opencv import require_cv2
 from vecsketch.atomic import atomic_target
+
+#: What needs OpenCV here, for its install hint.
+_OPENCV_FOR = "reading videos and resizing frames"
 
 __all__ = [
     "IMAGE_EXTENSIONS", "DEFAULT_FPS", "MAX_IMAGE_PIXELS", "Clip", "ClipReader", "load_clip",
@@ -232,7 +236,7 @@ def _read_mask(path: Path) -> np.ndarray:
 def _open_video(path: Path) -> tuple[Any, float]:
     """An opened ``cv2.VideoCapture`` of ``path`` and its frame rate; pictures larger than
     MAX_IMAGE_PIXELS and undecodable files are refused with one-line ``ValueError``s."""
-    cv2 = _cv2()
+    cv2 = require_cv2(_OPENCV_FOR)
     if path.suffix.lower() in IMAGE_EXTENSIONS:  # one picture: Pillow reads its size cheaply
         try:
             with _open_image(path, "image"):
@@ -256,7 +260,7 @@ def _open_video(path: Path) -> tuple[Any, float]:
 
 def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
     """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
-    cv2 = _cv2()
+    cv2 = require_cv2(_OPENCV_FOR)
     cap, fps = _open_video(path)
     frames: list[np.ndarray] = []
     count = 0
@@ -273,16 +277,6 @@ def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], f
     if not frames:
         raise ValueError(f"video {path} has no decodable frames")
     return frames, fps, count
-
-
-def _cv2():
-    try:
-        import cv2
-    except ImportError as exc:  # pragma: no cover - a declared dependency
-        raise ImportError(
-            "reading videos and resizing frames needs OpenCV: pip install opencv-python-headless"
-        ) from exc
-    return cv2
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -339,7 +333,7 @@ def _target_size(size: int | Sequence[int] | None, h: int, w: int) -> tuple[int,
 
 
 def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    cv2 = _cv2()
+    cv2 = require_cv2(_OPENCV_FOR)
     h, w = image.shape[:2]
     if (h, w) == hw:
         return image
@@ -674,7 +668,7 @@ class ClipReader:
                           f"{self.num_frames} frames when the reader opened it")  # fmt: skip
 
     def _decode(self, start: int, stop: int) -> list[np.ndarray]:
-        cv2 = _cv2()
+        cv2 = require_cv2(_OPENCV_FOR)
         if self._cap is None or start < self._pos:
             self.close()
             self._cap, _ = _open_video(self._path)
@@ -704,7 +698,7 @@ def write_video(path: str | os.PathLike, frames: torch.Tensor, fps: float = DEFA
 
     Returns the path. Raises ``ValueError`` when OpenCV cannot open a writer for it.
     """
-    cv2 = _cv2()
+    cv2 = require_cv2(_OPENCV_FOR)
     require_tensor("frames", frames)
     if frames.dim() != 4 or frames.shape[1] not in (1, 3):
         raise ValueError(

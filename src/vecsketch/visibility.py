@@ -7,7 +7,7 @@ the middle of the body) or tear it across the body to the nearest contour (it wo
 its width fades to zero in those frames and back where it draws a contour again.
 
 With ``d_n^t`` the mean distance (pixels) of stroke n's samples to the nearest contour in frame
-t (contour maps from :func:`~vecsketch.losses.contour_map`)::
+t (contour maps from :func:`~vecsketch.contours.contour_map`)::
 
     a_n^t = clamp((threshold + softness - d_n^t) / (2 softness), 0, 1)    (1 on a contour, 0 far)
     v_n^t = min(a_n^t, (G_sigma * a_n)(t))                                 (smoothed along time)

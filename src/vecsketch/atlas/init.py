@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import torch
 
+from vecsketch._opencv import require_cv2
 from vecsketch.atlas.coords import Normalizer
 from vecsketch.imaging import luma, pixel_centres
 
@@ -100,12 +101,7 @@ def register_ecc(
     """
     import numpy as np
 
-    try:
-        import cv2
-    except ImportError as exc:  # pragma: no cover - a declared dependency
-        raise ImportError(
-            "affine initialisation needs OpenCV: pip install opencv-python-headless"
-        ) from exc
+    cv2 = require_cv2("affine initialisation")
     if int(mask.sum()) < MIN_POINTS:
         return None
     w_cv = (torch.linalg.inv(_CV_TO_PX) @ init @ _CV_TO_PX)[:2].numpy().astype(np.float32)

@@ -29,6 +29,7 @@ import torch
 
 from vecsketch._checks import describe, require_float, require_shape, require_tensor
 from vecsketch.bezier import evaluate
+from vecsketch.contours import distance_to_region
 from vecsketch.flow import sample_bilinear
 
 __all__ = [
@@ -47,7 +48,7 @@ def stroke_usefulness(points: torch.Tensor, distance: torch.Tensor, *, samples: 
     Args:
         points: (T, N, 4, 2) control points, pixels.
         distance: (T, 1, H, W) distance to the contours (e.g.
-            :func:`~vecsketch.losses.distance_to_region` of the contour maps).
+            :func:`~vecsketch.contours.distance_to_region` of the contour maps).
         samples: samples per stroke, ends included.
     Returns:
         (N,) pixels (lower is more useful), in points' dtype.
@@ -72,8 +73,6 @@ def uncovered_contours(contours: torch.Tensor, ink: torch.Tensor, *, radius: flo
     Returns:
         (T, 1, H, W) bool.
     """
-    from vecsketch.losses.region import distance_to_region
-
     near = distance_to_region(ink > 0.5) <= radius
     empty = ~(ink > 0.5).flatten(1).any(1)  # a frame without ink covers nothing
     near[empty] = False
@@ -107,10 +106,10 @@ def reanchor_strokes(
 
     Args:
         points: (T, N, 4, 2) control points, pixels.
-        contours: (T, 1, H, W) contour maps in {0, 1} (:func:`~vecsketch.losses.contour_map`).
+        contours: (T, 1, H, W) contour maps in {0, 1} (:func:`~vecsketch.contours.contour_map`).
         distance: (T, 1, H, W) distance to those contours.
         ink: (T, 1, H, W) ink of the current sketch.
-        motion: the :class:`~vecsketch.metrics.Motion` that carries a new stroke from its seed
+        motion: the :class:`~vecsketch.motion.Motion` that carries a new stroke from its seed
             frame to every other frame (:func:`~vecsketch.init.track_strokes`).
         length: new strokes' length in pixels.
         threshold: strokes farther than this from the contours (median over frames) move.

@@ -18,8 +18,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from vecsketch._checks import describe, require_float, require_range, require_tensor, same_device
+from vecsketch.clip import normalize as clip_normalize
 from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
-from vecsketch.losses.semantic import clip_normalize
 
 __all__ = ["clip_saliency", "fallback_saliency"]
 

@@ -34,6 +34,7 @@ from vecsketch._checks import (
     require_tensor,
     same_device,
 )
+from vecsketch.contours import contour_map
 from vecsketch.imaging import gaussian_blur
 from vecsketch.init.saliency import clip_saliency, fallback_saliency
 from vecsketch.init.sampling import sample_points
@@ -50,7 +51,7 @@ __all__ = [
 
 #: Where strokes start and how they are shaped: ``"paper"`` - saliency x (1 - XDoG) and random
 #: walks (CLIPasso, the paper); ``"contours"`` - saliency x contours (the silhouette and the
-#: object's main edges, :func:`~vecsketch.losses.contour_map`) and straight strokes along them.
+#: object's main edges, :func:`~vecsketch.contours.contour_map`) and straight strokes along them.
 INIT_KINDS = ("paper", "contours")
 
 SaliencyLike = (
@@ -239,6 +240,23 @@ def _sample_all(
     return torch.stack(out)  # (T, n, 2)
 
 
+def _candidates(
+    frames, n, saliency, masks, generator, temperature, use_xdog, kind
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """What both initialisations share: ``(frames, contours or None, candidate start points
+    (T, n, 2))``, n points sampled per frame from :func:`stroke_probability`.
+
+    The generator draws only here and in what each caller does next, in that order, so both
+    initialisations draw exactly what they drew when each had its own copy of these lines.
+    """
+    require_positive_int("n", n)
+    frames = _check_frames(frames)
+    contours = _contours(frames, masks, kind)
+    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
+                              contours=contours)  # fmt: skip
+    return frames, contours, _sample_all(prob, n, temperature, generator)
+
+
 def cross_frame_init(
     frames: torch.Tensor,
     n: int,
@@ -269,13 +287,9 @@ def cross_frame_init(
         (N,) int64 source frame indices, and (T, N, 4, 2) the same strokes copied to every frame
         (an independent tensor, ready to warm up).
     """
-    require_positive_int("n", n)
-    frames = _check_frames(frames)
+    frames, contours, cand = _candidates(frames, n, saliency, masks, generator, temperature,
+                                         use_xdog, kind)  # fmt: skip
     t, _, h, w = frames.shape
-    contours = _contours(frames, masks, kind)
-    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
-                              contours=contours)  # fmt: skip
-    cand = _sample_all(prob, n, temperature, generator)  # (T, n, 2)
     pick = torch.randperm(t * n, generator=generator, device=frames.device)[:n]
     source_frames = torch.div(pick, n, rounding_mode="floor")
     starts = cand.reshape(t * n, 2)[pick]
@@ -302,13 +316,9 @@ def framewise_init(
     Arguments as :func:`cross_frame_init`. Returns (T, N, 4, 2): stroke n of frame t starts at
     frame t's n-th sampled point; strokes of different frames are unrelated.
     """
-    require_positive_int("n", n)
-    frames = _check_frames(frames)
+    frames, contours, cand = _candidates(frames, n, saliency, masks, generator, temperature,
+                                         use_xdog, kind)  # fmt: skip
     t, _, h, w = frames.shape
-    contours = _contours(frames, masks, kind)
-    prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
-                              contours=contours)  # fmt: skip
-    cand = _sample_all(prob, n, temperature, generator)
     which = torch.arange(t, device=frames.device).repeat_interleave(n)
     strokes = _shape(cand.reshape(t * n, 2), which, contours, h, w, step, length, generator)
     return strokes.view(t, n, 4, 2)
@@ -319,8 +329,6 @@ def _contours(frames: torch.Tensor, masks: torch.Tensor | None, kind: str) -> to
         raise ValueError(f"kind must be one of {INIT_KINDS}, got {kind!r}")
     if kind == "paper":
         return None
-    from vecsketch.losses.structure import contour_map
-
     m = _check_masks(masks, frames)
     return contour_map(frames, None if m is None else (m > 0.5)[:, None])
 

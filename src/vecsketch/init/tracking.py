@@ -10,7 +10,7 @@ at (or near) its twin, so the warm-up only corrects the drift of the chained flo
     p^{t+1} = p^t + F_t(p^t)   for t >= f_n,       p^{t-1} = p^t + B_{t-1}(p^t)   for t <= f_n,
 
 starting at the source stroke ``p^{f_n}`` in its source frame, with F and B the forward and
-backward motion (:class:`~vecsketch.metrics.Motion`, e.g. from
+backward motion (:class:`~vecsketch.motion.Motion`, e.g. from
 ``motion_from_flow(compute_flow(clip), clip.masks)``), read bilinearly.
 """
 
@@ -19,7 +19,8 @@ from __future__ import annotations
 import torch
 
 from vecsketch._checks import describe, require_float, require_shape, require_tensor
-from vecsketch.flow import sample_bilinear
+from vecsketch.flow import FlowField, sample_bilinear
+from vecsketch.motion import Motion, motion_from_flow
 
 __all__ = ["track_strokes"]
 
@@ -34,7 +35,7 @@ def track_strokes(
     Args:
         source_points: (N, 4, 2) float, strokes in their source frames, pixels.
         source_frames: (N,) int64 source frame of each stroke.
-        motion: a :class:`~vecsketch.metrics.Motion` of the T-frame clip (or a
+        motion: a :class:`~vecsketch.motion.Motion` of the T-frame clip (or a
             :class:`~vecsketch.flow.FlowField`).
     Returns:
         ``(points, known)``: (T, N, 4, 2) tracked control points (the source copies exactly as
@@ -43,9 +44,6 @@ def track_strokes(
         left the frame) the point keeps following the motion field; the warm-up then corrects
         it through the atlas.
     """
-    from vecsketch.flow import FlowField
-    from vecsketch.metrics.motion import Motion, motion_from_flow
-
     if isinstance(motion, FlowField):
         motion = motion_from_flow(motion)
     if not isinstance(motion, Motion):

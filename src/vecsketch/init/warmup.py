@@ -14,7 +14,7 @@ from collections.abc import Callable
 import torch
 
 from vecsketch._checks import require_float, require_positive_int, require_shape, require_tensor
-from vecsketch.losses.atlas import WarmupLoss
+from vecsketch.losses.consistency import WarmupLoss
 
 __all__ = ["warmup"]
 

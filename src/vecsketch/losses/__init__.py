@@ -16,7 +16,6 @@ Every loss is called as ``loss(points=..., rendered=..., targets=..., frames=...
 """
 
 from vecsketch.losses.anchor import AnchorLoss
-from vecsketch.losses.atlas import ConsistencyLoss, WarmupLoss, map_points
 from vecsketch.losses.augment import (
     AugmentParams,
     apply_augment,
@@ -25,6 +24,7 @@ from vecsketch.losses.augment import (
 )
 from vecsketch.losses.base import CombinedLoss, LossContext, SketchLoss
 from vecsketch.losses.chunked import StepResult, backward_step, frame_chunks
+from vecsketch.losses.consistency import ConsistencyLoss, WarmupLoss, map_points
 from vecsketch.losses.motion import MotionConsistencyLoss
 from vecsketch.losses.region import (
     ObjectRegionLoss,

@@ -15,8 +15,7 @@ from __future__ import annotations
 import torch
 
 from vecsketch._checks import describe, require_float, require_shape, require_tensor
-from vecsketch.losses.atlas import _check_points
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_points
 
 __all__ = ["AnchorLoss"]
 

@@ -44,7 +44,9 @@ To write a loss, subclass :class:`SketchLoss`, set ``requires`` and implement
 ``compute(self, ctx) -> Tensor``. ``requires`` is also the contract with the composer
 (:mod:`vecsketch.losses.terms`): it supplies every field a term declares (the atlas and the
 motion included) and refuses, before the first step, a term that declares nothing or something
-the run does not have.
+the run does not have. The input checks every loss of the package shares (points,
+rendered/target images, the reduction) are here too, so that all losses accept and refuse the
+same things with the same messages.
 """
 
 from __future__ import annotations
@@ -59,9 +61,37 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from vecsketch._checks import describe
+from vecsketch._checks import describe, require_float, require_shape, require_tensor, same_device
 
 __all__ = ["LossContext", "SketchLoss", "CombinedLoss"]
+
+
+def _check_reduction(reduction: str) -> str:
+    """``"sum"`` or ``"mean"``, else a ValueError naming ``reduction``."""
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+    return reduction
+
+
+def _check_points(points: object, name: str = "points") -> torch.Tensor:
+    """A (T, N, 4, 2) float tensor of control points, else a TypeError/ValueError naming it."""
+    points = require_float(name, require_tensor(name, points))
+    require_shape(name, points, (None, None, 4, 2), "(T, N, 4, 2)")
+    return points
+
+
+def _check_image_inputs(ctx: LossContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(rendered, targets)`` of an image loss: both (B, 3, H, W) float, same shape and device."""
+    rendered = require_float("rendered", require_tensor("rendered", ctx.rendered))
+    targets = require_float("targets", require_tensor("targets", ctx.targets))
+    require_shape("rendered", rendered, (None, 3, None, None), "(B, 3, H, W)")
+    if targets.shape != rendered.shape:
+        raise ValueError(
+            f"targets must have the shape of rendered {tuple(rendered.shape)}, "
+            f"got {tuple(targets.shape)}"
+        )
+    same_device("targets", targets, "rendered", rendered)
+    return rendered, targets
 
 
 @dataclass

@@ -28,7 +28,7 @@ lr = 1 px that chatter alone leaves ~0.9 px of jitter on perfectly tracked strok
 stay put; far away it is the robust L1 (an occlusion's outliers pull no harder than 1 per
 pixel).
 
-The motion is a :class:`~vecsketch.metrics.Motion`: from optical flow
+The motion is a :class:`~vecsketch.motion.Motion`: from optical flow
 (``motion_from_flow(compute_flow(clip), clip.masks)``: outside the object's mask the flow is
 copied from the nearest mask pixel, because the ink of an outline moves with the object, not with
 the background beside it), or any point map.
@@ -40,8 +40,8 @@ import torch
 
 from vecsketch._checks import describe
 from vecsketch.flow import FlowField, sample_bilinear
-from vecsketch.losses.atlas import _check_points, _check_reduction
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_points, _check_reduction
+from vecsketch.motion import Motion, motion_from_flow
 
 __all__ = ["MotionConsistencyLoss"]
 
@@ -55,9 +55,9 @@ class MotionConsistencyLoss(SketchLoss):
     every pair where the motion is valid.
 
     Args:
-        motion: a :class:`~vecsketch.metrics.Motion` of the clip (T frames, H x W), or a
+        motion: a :class:`~vecsketch.motion.Motion` of the clip (T frames, H x W), or a
             :class:`~vecsketch.flow.FlowField` (then ``masks`` extends it from the object, as
-            :func:`~vecsketch.metrics.motion_from_flow`).
+            :func:`~vecsketch.motion.motion_from_flow`).
         masks: (T, 1, H, W) bool, only with a FlowField.
         reduction: ``"sum"`` (as the atlas terms: the weight then scales with T and N) or
             ``"mean"`` (per valid-weighted point pair and direction).
@@ -79,8 +79,6 @@ class MotionConsistencyLoss(SketchLoss):
         epsilon: float = 0.5,
     ) -> None:
         super().__init__()
-        from vecsketch.metrics.motion import Motion, motion_from_flow
-
         if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not epsilon >= 0:
             raise ValueError(f"epsilon must be a number of pixels >= 0, got {epsilon!r}")
         self.epsilon = float(epsilon)
@@ -91,7 +89,7 @@ class MotionConsistencyLoss(SketchLoss):
             raise ValueError("masks is only used with a FlowField motion")
         if not isinstance(motion, Motion):
             raise TypeError(
-                f"motion must be a vecsketch.metrics.Motion or a vecsketch.flow.FlowField, got "
+                f"motion must be a vecsketch.motion.Motion or a vecsketch.flow.FlowField, got "
                 f"{describe(motion)}"
             )
         self.motion = motion

@@ -22,70 +22,17 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
-from vecsketch._checks import describe, require_positive_int, require_tensor
+from vecsketch._checks import require_positive_int
 from vecsketch.bezier import evaluate
+
+# Re-exported: the region and its distance have their own home (init/ and visibility use them).
+from vecsketch.contours import distance_to_region, object_region, region_from_alpha
 from vecsketch.flow import sample_bilinear
-from vecsketch.losses.atlas import _check_points, _check_reduction
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_points, _check_reduction
 
 __all__ = ["ObjectRegionLoss", "distance_to_region", "region_from_alpha", "object_region"]
-
-
-def distance_to_region(masks: torch.Tensor) -> torch.Tensor:
-    """Euclidean distance in pixels from every pixel centre to the nearest region pixel.
-
-    Args:
-        masks: (T, 1, H, W) or (T, H, W) bool (or 0/1) region masks.
-    Returns:
-        (T, 1, H, W) float32 on the masks' device: 0 on the region, elsewhere the distance from
-        the pixel centre to the region's nearest pixel edge (centre-to-centre distance minus half
-        a pixel); frames with an empty region get 0 everywhere (nothing to pull towards).
-    """
-    from scipy.ndimage import distance_transform_edt
-
-    require_tensor("masks", masks)
-    if masks.dim() == 3:
-        masks = masks[:, None]
-    if masks.dim() != 4 or masks.shape[1] != 1:
-        raise ValueError(f"masks must have shape (T, 1, H, W) or (T, H, W), got {describe(masks)}")
-    m = masks.detach().cpu().numpy() > 0.5
-    out = np.zeros(m.shape, dtype=np.float32)
-    for t in range(m.shape[0]):
-        if m[t, 0].any():
-            # The transform measures centre to centre; the region ends half a pixel before the
-            # nearest region pixel's centre (exact along the axes).
-            out[t, 0] = np.maximum(distance_transform_edt(~m[t, 0]) - 0.5, 0.0)
-    return torch.from_numpy(out).to(masks.device)
-
-
-def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
-    """(T, 1, H, W) foreground alpha (e.g. stacked ``LayeredAtlas.alpha(t)``) -> bool region."""
-    require_tensor("alpha", alpha)
-    if not 0.0 < threshold < 1.0:
-        raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
-    return alpha > threshold
-
-
-def object_region(masks: torch.Tensor | None, atlas=None, num_frames: int | None = None):
-    """The object's region of a clip: its ``masks`` (T, 1, H, W) bool when it has them, else
-    the atlas's alpha > 0.5 in each of ``num_frames`` frames, else None (no region known).
-
-    Example:
-        >>> import torch
-        >>> from vecsketch.losses.region import object_region
-        >>> masks = torch.zeros(2, 1, 8, 8, dtype=torch.bool)
-        >>> object_region(masks) is masks, object_region(None) is None
-        (True, True)
-    """
-    if masks is not None:
-        return masks
-    if atlas is None or not hasattr(atlas, "alpha") or num_frames is None:
-        return None
-    alpha = torch.stack([atlas.alpha(t) for t in range(num_frames)])
-    return region_from_alpha(alpha)
 
 
 class ObjectRegionLoss(SketchLoss):

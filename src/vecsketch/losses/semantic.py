@@ -43,36 +43,24 @@ from torch import nn
 
 from vecsketch._checks import (
     describe,
-    require_float,
     require_positive_int,
-    require_shape,
     require_tensor,
     same_device,
 )
+
+# CLIP's input normalisation has one home, vecsketch.clip; clip_normalize is that function under
+# the name this module has always exported (and the statistics under their old private names).
+from vecsketch.clip.preprocess import CLIP_MEAN as _CLIP_MEAN  # noqa: F401
+from vecsketch.clip.preprocess import CLIP_STD as _CLIP_STD  # noqa: F401
+from vecsketch.clip.preprocess import normalize as clip_normalize
 from vecsketch.losses.augment import AugmentParams, apply_augment, draw_augment_params
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_image_inputs
 from vecsketch.losses.structure import EdgeStructureLoss
 
 __all__ = ["SemanticLoss", "semantic_loss", "clip_normalize"]
 
-# OpenAI CLIP's published input statistics; used only when vecsketch.clip is not importable
-# (its `normalize` is preferred so there is one source of truth).
-_CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-_CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
-
 _RESNET_DEFAULT = {"layer2": 1.0, "layer3": 1.0}
 _VIT_DEFAULT = {"block3": 1.0, "block5": 1.0, "block9": 1.0}
-
-
-def clip_normalize(images: torch.Tensor) -> torch.Tensor:
-    """CLIP input normalisation of (B, 3, H, W) RGB in [0, 1] (``vecsketch.clip.normalize``)."""
-    try:
-        from vecsketch.clip import normalize
-    except ImportError:
-        mean = torch.tensor(_CLIP_MEAN, dtype=images.dtype, device=images.device)
-        std = torch.tensor(_CLIP_STD, dtype=images.dtype, device=images.device)
-        return (images - mean.view(1, 3, 1, 1)) / std.view(1, 3, 1, 1)
-    return normalize(images)
 
 
 def _tower_tensors(tower: nn.Module) -> list[torch.Tensor]:
@@ -371,15 +359,7 @@ class SemanticLoss(SketchLoss):
 
     # ------------------------------------------------------------------ the loss
     def compute(self, ctx: LossContext) -> torch.Tensor:
-        rendered = require_float("rendered", require_tensor("rendered", ctx.rendered))
-        targets = require_float("targets", require_tensor("targets", ctx.targets))
-        require_shape("rendered", rendered, (None, 3, None, None), "(B, 3, H, W)")
-        if targets.shape != rendered.shape:
-            raise ValueError(
-                f"targets must have the shape of rendered {tuple(rendered.shape)}, "
-                f"got {tuple(targets.shape)}"
-            )
-        same_device("targets", targets, "rendered", rendered)
+        rendered, targets = _check_image_inputs(ctx)
         b = rendered.shape[0]
         if ctx.frames is None:
             frames = list(range(b))

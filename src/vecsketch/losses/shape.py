@@ -23,8 +23,7 @@ import math
 
 import torch
 
-from vecsketch.losses.atlas import _check_points, _check_reduction
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_points, _check_reduction
 
 __all__ = ["StrokeShapeLoss"]
 

@@ -23,10 +23,13 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from vecsketch._checks import require_float, require_positive_int, require_shape, require_tensor
+from vecsketch._checks import require_positive_int
+
+# Re-exported: the contours have their own home (the initialisation and visibility use them).
+from vecsketch.contours import contour_map, silhouette
 from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
 from vecsketch.imaging import ink as ink_map  # the metrics' ink too: one definition of ink
-from vecsketch.losses.base import LossContext, SketchLoss
+from vecsketch.losses.base import LossContext, SketchLoss, _check_image_inputs
 
 __all__ = ["EdgeStructureLoss", "edge_map", "contour_map", "silhouette", "ink_map"]
 
@@ -43,87 +46,6 @@ def edge_map(images: torch.Tensor, *, sigma: float = 1.0, quantile: float = 0.99
     g = gradient_magnitude(gaussian_blur(luma(images), sigma))
     q = torch.quantile(g.flatten(1), quantile, dim=1).clamp(min=1e-3)  # flat images: no edges
     return (g / q.view(-1, 1, 1, 1)).clamp(max=1.0)
-
-
-def silhouette(masks: torch.Tensor) -> torch.Tensor:
-    """The outline of bool masks (B, 1, H, W): mask pixels with a 4-neighbour outside the mask
-    (the frame's border does not count as outside). Returns (B, 1, H, W) bool."""
-    require_tensor("masks", masks)
-    if masks.dim() != 4 or masks.shape[1] != 1:
-        raise ValueError(f"masks must have shape (B, 1, H, W), got {tuple(masks.shape)}")
-    m = masks.bool()
-    p = F.pad(m.to(torch.uint8), (1, 1, 1, 1), mode="replicate").bool()
-    inner = p[..., 1:-1, :-2] & p[..., 1:-1, 2:] & p[..., :-2, 1:-1] & p[..., 2:, 1:-1]
-    return m & ~inner
-
-
-def contour_map(
-    images: torch.Tensor,
-    masks: torch.Tensor | None = None,
-    *,
-    sigma: float = 1.0,
-    quantile: float = 0.8,
-    low_ratio: float = 0.4,
-) -> torch.Tensor:
-    """Thin contours of images, as a person would draw them: 1 on a contour, 0 elsewhere.
-
-    Canny edges (OpenCV) of the blurred luma with thresholds chosen per image, so that faint
-    objects (a white dog on white paper) get their contours as well as contrasty ones: the high
-    threshold is the ``quantile`` of the Sobel gradient magnitude over the pixels that have any
-    gradient (inside the masks, when given), the low one ``low_ratio`` times it. With masks the
-    silhouette (:func:`silhouette`) is added, and edges are kept only on the masks grown by two
-    pixels.
-
-    Args:
-        images: (B, 3, H, W) or (B, 1, H, W) in [0, 1].
-        masks: (B, 1, H, W) bool object masks, or None.
-        sigma: Gaussian blur before the edge detector, pixels.
-        quantile: in (0, 1): the share of gradient pixels below the high threshold.
-        low_ratio: in (0, 1]: low threshold / high threshold (hysteresis).
-    Returns:
-        (B, 1, H, W) in {0, 1}, the images' dtype and device (no gradient).
-    """
-    import cv2
-    import numpy as np
-
-    x = require_float("images", require_tensor("images", images))
-    require_shape("images", x, (None, None, None, None), "(B, C, H, W)")
-    if not (0.0 < quantile < 1.0):
-        raise ValueError(f"quantile must be in (0, 1), got {quantile!r}")
-    if not (0.0 < low_ratio <= 1.0):
-        raise ValueError(f"low_ratio must be in (0, 1], got {low_ratio!r}")
-    b, _, h, w = x.shape
-    if masks is not None:
-        require_tensor("masks", masks)
-        if tuple(masks.shape) != (b, 1, h, w):
-            raise ValueError(f"masks must have shape {(b, 1, h, w)}, got {tuple(masks.shape)}")
-        masks = masks.bool()
-    with torch.no_grad():
-        grey = gaussian_blur(luma(x.detach().to(torch.float64)), sigma) if sigma > 0 else luma(x)
-        u8 = (grey[:, 0].clamp(0, 1) * 255.0 + 0.5).floor().to(torch.uint8).cpu().numpy()
-        region = None
-        if masks is not None:
-            grown = F.max_pool2d(masks.to(torch.float32), 5, stride=1, padding=2) > 0
-            region = grown[:, 0].cpu().numpy()
-        out = np.zeros((b, h, w), dtype=bool)
-        for i in range(b):
-            g = u8[i]
-            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
-            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-            mag = np.hypot(gx, gy)
-            sel = mag > 4.0  # more than about one grey level per pixel: any gradient at all
-            if region is not None:
-                sel &= region[i]
-            if not sel.any():
-                continue
-            # below the strongest edge: on clean step edges every edge pixel has the maximum
-            high = max(min(float(np.quantile(mag[sel], quantile)), 0.75 * float(mag.max())), 8.0)
-            edges = cv2.Canny(g, low_ratio * high, high, L2gradient=True) > 0
-            out[i] = edges if region is None else edges & region[i]
-        result = torch.from_numpy(out)[:, None].to(x.device)
-        if masks is not None:
-            result |= silhouette(masks)
-    return result.to(x.dtype)
 
 
 class EdgeStructureLoss(SketchLoss):
@@ -191,14 +113,7 @@ class EdgeStructureLoss(SketchLoss):
         return out
 
     def compute(self, ctx: LossContext) -> torch.Tensor:
-        rendered = require_float("rendered", require_tensor("rendered", ctx.rendered))
-        targets = require_float("targets", require_tensor("targets", ctx.targets))
-        require_shape("rendered", rendered, (None, 3, None, None), "(B, 3, H, W)")
-        if targets.shape != rendered.shape:
-            raise ValueError(
-                f"targets must have the shape of rendered {tuple(rendered.shape)}, "
-                f"got {tuple(targets.shape)}"
-            )
+        rendered, targets = _check_image_inputs(ctx)
         masks = ctx.masks
         if masks is not None and tuple(masks.shape) != (rendered.shape[0], 1, *rendered.shape[2:]):
             raise ValueError(

@@ -2,7 +2,7 @@
 
 - temporal coherence: :func:`flicker` (ink change after motion compensation) and
   :func:`stroke_jitter` (control points vs the motion of the object under them), against a
-  :class:`Motion` from ground-truth affines (:func:`motion_from_affine`), optical flow
+  :class:`Motion` (re-exported from :mod:`vecsketch.motion`) from ground-truth affines (:func:`motion_from_affine`), optical flow
   (:func:`motion_from_flow`) or any point map (:func:`motion_from_callable`);
 - placement: :func:`on_object` (the share of the ink on the object, per frame);
 - fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object, and
@@ -27,23 +27,26 @@ from vecsketch.metrics.fidelity import (
     edge_recall_from_masks,
     on_object,
 )
-from vecsketch.metrics.motion import (
-    Motion,
-    affine_point_map,
-    as_motion,
-    motion_from_affine,
-    motion_from_callable,
-    motion_from_flow,
-    warp,
-)
 from vecsketch.metrics.region import DEFAULT_DILATE, dilate_masks, ink
-from vecsketch.metrics.report import METRICS, default_motion, evaluate, format_table
+from vecsketch.metrics.report import METRICS, evaluate, format_table
 from vecsketch.metrics.temporal import (
     DEFAULT_FLICKER_BLUR,
     FlickerResult,
     JitterResult,
     flicker,
     stroke_jitter,
+)
+
+# The motion has its own home (every stage uses it); the metrics keep exporting it.
+from vecsketch.motion import (
+    Motion,
+    affine_point_map,
+    as_motion,
+    default_motion,
+    motion_from_affine,
+    motion_from_callable,
+    motion_from_flow,
+    warp,
 )
 
 __all__ = [

@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from vecsketch._checks import describe, require_tensor, same_device
+from vecsketch._opencv import require_cv2
 from vecsketch.metrics.region import (
     DEFAULT_DILATE,
     check_frames,
@@ -33,16 +34,6 @@ from vecsketch.video import Clip
 
 #: Canny hysteresis thresholds on 8-bit grey frames (OpenCV's usual pair).
 DEFAULT_CANNY = (100, 200)
-
-
-def _cv2():
-    try:
-        import cv2
-    except ImportError as exc:  # pragma: no cover - a declared dependency
-        raise ImportError(
-            "edge detection needs OpenCV: pip install opencv-python-headless"
-        ) from exc
-    return cv2
 
 
 def _check_canny(canny: object) -> tuple[float, float]:
@@ -88,7 +79,7 @@ def canny_edges(
     Returns:
         (T, 1, H, W) bool on the device of the frames.
     """
-    cv2 = _cv2()
+    cv2 = require_cv2("edge detection")
     x, clip_masks = _clip_parts(frames, "frames")
     x = check_frames("frames", x)
     low, high = _check_canny(canny)

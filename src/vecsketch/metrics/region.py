@@ -14,8 +14,8 @@ import torch.nn.functional as F
 
 from vecsketch._checks import describe, require_float, require_tensor
 
-# Re-exported: the metrics' ink and blur are the ones of vecsketch.imaging.
-from vecsketch.imaging import gaussian_blur, ink
+# Re-exported: the metrics' ink, blur and pixel lookup are the ones of vecsketch.imaging.
+from vecsketch.imaging import gaussian_blur, ink, nearest_pixel
 
 __all__ = [
     "DEFAULT_DILATE",
@@ -88,17 +88,3 @@ def dilate_masks(masks: torch.Tensor, radius: int) -> torch.Tensor:
     # (float32 sums of 0/1 are exact at these sizes).
     grown = F.conv2d(masks.float(), k, padding=radius)
     return grown > 0.5
-
-
-def nearest_pixel(xy: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pixel (row, col) containing each point of ``xy`` (..., 2), and whether it is in the frame.
-
-    Pixel (i, j) covers x in [j, j+1), y in [i, i+1). Returns ``(flat index (...,) long, inside
-    (...,) bool)``; the index of a point outside the frame is clamped (use ``inside``).
-    """
-    col = torch.floor(xy[..., 0])
-    row = torch.floor(xy[..., 1])
-    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & torch.isfinite(xy).all(-1)
-    col = col.nan_to_num(0).clamp(0, width - 1).long()
-    row = row.nan_to_num(0).clamp(0, height - 1).long()
-    return row * width + col, inside

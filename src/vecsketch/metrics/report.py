@@ -16,7 +16,6 @@ from collections.abc import Sequence
 import torch
 
 from vecsketch._checks import describe
-from vecsketch.flow import compute_flow
 from vecsketch.metrics.fidelity import (
     DEFAULT_CANNY,
     DEFAULT_ON_OBJECT_DILATE,
@@ -24,9 +23,11 @@ from vecsketch.metrics.fidelity import (
     clip_similarity,
     on_object,
 )
-from vecsketch.metrics.motion import Motion, as_motion, motion_from_affine, motion_from_flow
 from vecsketch.metrics.region import DEFAULT_DILATE
 from vecsketch.metrics.temporal import DEFAULT_FLICKER_BLUR, flicker, stroke_jitter
+
+# default_motion is re-exported: it was defined here.
+from vecsketch.motion import as_motion, default_motion
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip
 
@@ -44,20 +45,6 @@ METRICS: dict[str, tuple[str, str, str]] = {
     "on_object_worst": ("on-object worst", "higher", "ink on the object in the worst frame"),
     "clip": ("CLIP cos", "higher", "cosine of CLIP embeddings, sketch vs frame"),
 }
-
-
-def default_motion(clip: Clip, *, flow_method: str = "dis", cache: bool = True) -> Motion:
-    """The motion :func:`evaluate` uses: exact affines when the clip has them, else optical flow.
-
-    Flow comes from :func:`vecsketch.flow.compute_flow` (cached on disk) and is extended from the
-    masks (:func:`motion_from_flow`). Compute it once and pass it to every ``evaluate`` call of a
-    benchmark, so all methods are judged against the same motion.
-    """
-    if not isinstance(clip, Clip):
-        raise TypeError(f"clip must be a vecsketch.video.Clip, got {describe(clip)}")
-    if clip.foreground_affine is not None:
-        return motion_from_affine(clip)
-    return motion_from_flow(compute_flow(clip, method=flow_method, cache=cache), clip.masks)
 
 
 def evaluate(

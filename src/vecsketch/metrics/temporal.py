@@ -1,7 +1,7 @@
 """Temporal coherence of a sketch video: flicker (pixels) and stroke jitter (control points).
 
 Both compare frame t+1 of the sketch with frame t carried along by the video's motion (a
-:class:`~vecsketch.metrics.motion.Motion`: exact affines on synthetic clips, consistency-checked
+:class:`~vecsketch.motion.Motion`: exact affines on synthetic clips, consistency-checked
 optical flow on real ones), inside the foreground mask grown by ``dilate`` pixels.
 
 flicker, for pair t (frame t -> t+1), with I the (slightly blurred) ink of the sketch, the
@@ -31,7 +31,6 @@ import torch
 
 from vecsketch._checks import describe, require_finite, require_float, require_tensor, same_device
 from vecsketch.flow import FlowField
-from vecsketch.metrics.motion import Motion, as_motion, warp
 from vecsketch.metrics.region import (
     DEFAULT_DILATE,
     check_frames,
@@ -41,6 +40,7 @@ from vecsketch.metrics.region import (
     nearest_pixel,
     require_dilate,
 )
+from vecsketch.motion import Motion, as_motion, warp
 from vecsketch.video import Clip
 
 #: Gaussian sigma (pixels) applied to the ink before comparing. Bilinear warping of anti-aliased

@@ -1,0 +1,175 @@
+"""Where the object and its contours are: contour maps, silhouettes, regions, distances to them.
+
+The one home of these maps, which several stages read: the initialisation places strokes on
+contours (:func:`vecsketch.init.contour_strokes`), re-anchoring and visibility measure how far a
+stroke is from the nearest contour (:func:`distance_to_region` of a :func:`contour_map`), and the
+losses keep the ink on the object (:class:`vecsketch.losses.ObjectRegionLoss`) or compare the
+sketch with the contours (:class:`vecsketch.losses.EdgeStructureLoss`).
+
+- :func:`contour_map`: thin contours of images, as a person would draw them (Canny with
+  per-image thresholds, plus the masks' silhouette).
+- :func:`silhouette`: the outline of bool masks.
+- :func:`distance_to_region`: Euclidean distance in pixels to a region (0 on it).
+- :func:`region_from_alpha`: the object's region from a foreground alpha;
+  :func:`object_region`: a clip's region, from its masks or else its atlas.
+
+Maps are ``(T, 1, H, W)``; pixel (i, j) has its centre at (x, y) = (j + 0.5, i + 0.5), distances
+are in pixels. :mod:`vecsketch.losses` re-exports ``distance_to_region`` and
+``region_from_alpha``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vecsketch._checks import describe, require_float, require_shape, require_tensor
+from vecsketch._opencv import require_cv2
+from vecsketch.imaging import gaussian_blur, luma
+
+__all__ = [
+    "contour_map",
+    "distance_to_region",
+    "object_region",
+    "region_from_alpha",
+    "silhouette",
+]
+
+
+def silhouette(masks: torch.Tensor) -> torch.Tensor:
+    """The outline of bool masks (B, 1, H, W): mask pixels with a 4-neighbour outside the mask
+    (the frame's border does not count as outside). Returns (B, 1, H, W) bool."""
+    require_tensor("masks", masks)
+    if masks.dim() != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must have shape (B, 1, H, W), got {tuple(masks.shape)}")
+    m = masks.bool()
+    p = F.pad(m.to(torch.uint8), (1, 1, 1, 1), mode="replicate").bool()
+    inner = p[..., 1:-1, :-2] & p[..., 1:-1, 2:] & p[..., :-2, 1:-1] & p[..., 2:, 1:-1]
+    return m & ~inner
+
+
+def contour_map(
+    images: torch.Tensor,
+    masks: torch.Tensor | None = None,
+    *,
+    sigma: float = 1.0,
+    quantile: float = 0.8,
+    low_ratio: float = 0.4,
+) -> torch.Tensor:
+    """Thin contours of images, as a person would draw them: 1 on a contour, 0 elsewhere.
+
+    Canny edges (OpenCV) of the blurred luma with thresholds chosen per image, so that faint
+    objects (a white dog on white paper) get their contours as well as contrasty ones: the high
+    threshold is the ``quantile`` of the Sobel gradient magnitude over the pixels that have any
+    gradient (inside the masks, when given), the low one ``low_ratio`` times it. With masks the
+    silhouette (:func:`silhouette`) is added, and edges are kept only on the masks grown by two
+    pixels.
+
+    Args:
+        images: (B, 3, H, W) or (B, 1, H, W) in [0, 1].
+        masks: (B, 1, H, W) bool object masks, or None.
+        sigma: Gaussian blur before the edge detector, pixels.
+        quantile: in (0, 1): the share of gradient pixels below the high threshold.
+        low_ratio: in (0, 1]: low threshold / high threshold (hysteresis).
+    Returns:
+        (B, 1, H, W) in {0, 1}, the images' dtype and device (no gradient).
+    """
+    cv2 = require_cv2("contour maps")
+
+    x = require_float("images", require_tensor("images", images))
+    require_shape("images", x, (None, None, None, None), "(B, C, H, W)")
+    if not (0.0 < quantile < 1.0):
+        raise ValueError(f"quantile must be in (0, 1), got {quantile!r}")
+    if not (0.0 < low_ratio <= 1.0):
+        raise ValueError(f"low_ratio must be in (0, 1], got {low_ratio!r}")
+    b, _, h, w = x.shape
+    if masks is not None:
+        require_tensor("masks", masks)
+        if tuple(masks.shape) != (b, 1, h, w):
+            raise ValueError(f"masks must have shape {(b, 1, h, w)}, got {tuple(masks.shape)}")
+        masks = masks.bool()
+    with torch.no_grad():
+        grey = gaussian_blur(luma(x.detach().to(torch.float64)), sigma) if sigma > 0 else luma(x)
+        u8 = (grey[:, 0].clamp(0, 1) * 255.0 + 0.5).floor().to(torch.uint8).cpu().numpy()
+        region = None
+        if masks is not None:
+            grown = F.max_pool2d(masks.to(torch.float32), 5, stride=1, padding=2) > 0
+            region = grown[:, 0].cpu().numpy()
+        out = np.zeros((b, h, w), dtype=bool)
+        for i in range(b):
+            g = u8[i]
+            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+            mag = np.hypot(gx, gy)
+            sel = mag > 4.0  # more than about one grey level per pixel: any gradient at all
+            if region is not None:
+                sel &= region[i]
+            if not sel.any():
+                continue
+            # below the strongest edge: on clean step edges every edge pixel has the maximum
+            high = max(min(float(np.quantile(mag[sel], quantile)), 0.75 * float(mag.max())), 8.0)
+            edges = cv2.Canny(g, low_ratio * high, high, L2gradient=True) > 0
+            out[i] = edges if region is None else edges & region[i]
+        result = torch.from_numpy(out)[:, None].to(x.device)
+        if masks is not None:
+            result |= silhouette(masks)
+    return result.to(x.dtype)
+
+
+def distance_to_region(masks: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance in pixels from every pixel centre to the nearest region pixel.
+
+    Args:
+        masks: (T, 1, H, W) or (T, H, W) bool (or 0/1) region masks.
+    Returns:
+        (T, 1, H, W) float32 on the masks' device: 0 on the region, elsewhere the distance from
+        the pixel centre to the region's nearest pixel edge (centre-to-centre distance minus half
+        a pixel); frames with an empty region get 0 everywhere (nothing to pull towards).
+    """
+    # Imported here: scipy.ndimage costs a noticeable part of a second and only this needs it.
+    from scipy.ndimage import distance_transform_edt
+
+    require_tensor("masks", masks)
+    if masks.dim() == 3:
+        masks = masks[:, None]
+    if masks.dim() != 4 or masks.shape[1] != 1:
+        raise ValueError(f"masks must have shape (T, 1, H, W) or (T, H, W), got {describe(masks)}")
+    m = masks.detach().cpu().numpy() > 0.5
+    out = np.zeros(m.shape, dtype=np.float32)
+    for t in range(m.shape[0]):
+        if m[t, 0].any():
+            # The transform measures centre to centre; the region ends half a pixel before the
+            # nearest region pixel's centre (exact along the axes).
+            out[t, 0] = np.maximum(distance_transform_edt(~m[t, 0]) - 0.5, 0.0)
+    return torch.from_numpy(out).to(masks.device)
+
+
+def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """(T, 1, H, W) foreground alpha (e.g. stacked ``LayeredAtlas.alpha(t)``) -> bool region."""
+    require_tensor("alpha", alpha)
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
+    return alpha > threshold
+
+
+def object_region(
+    masks: torch.Tensor | None, atlas=None, num_frames: int | None = None
+) -> torch.Tensor | None:
+    """The object's region of a clip: its ``masks`` (T, 1, H, W) bool when it has them, else
+    the atlas's alpha > 0.5 in each of ``num_frames`` frames (:func:`region_from_alpha` of
+    ``atlas.alpha(t)`` stacked to (T, 1, H, W)), else None (no region known).
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.contours import object_region
+        >>> masks = torch.zeros(2, 1, 8, 8, dtype=torch.bool)
+        >>> object_region(masks) is masks, object_region(None) is None
+        (True, True)
+    """
+    if masks is not None:
+        return masks
+    if atlas is None or not hasattr(atlas, "alpha") or num_frames is None:
+        return None
+    alpha = torch.stack([atlas.alpha(t) for t in range(num_frames)])
+    return region_from_alpha(alpha)
