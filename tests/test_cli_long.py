@@ -6,17 +6,15 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 
+from spawned import fresh_env, sigterm_when
 from vecsketch import SketchVideo, export
 from vecsketch import cli as cli_module
 from vecsketch.cli import main
@@ -134,40 +132,17 @@ def test_bad_long_clip_options_are_one_line(clip_dirs, tmp_path, capsys, extra, 
     assert not (tmp_path / "out" / "checkpoints").exists()  # refused before any training
 
 
-def _env(tmp: Path) -> dict[str, str]:
-    env = {
-        k: v
-        for k, v in os.environ.items()
-        if k not in ("VECSKETCH_CLIP_WEIGHTS", "VECSKETCH_DEBUG")
-    }
-    src = str(Path(__file__).resolve().parents[1] / "src")
-    env.update(HOME=str(tmp / "home"), VECSKETCH_CACHE=str(tmp / "cache"),
-               PYTHONPATH=os.pathsep.join([src, env.get("PYTHONPATH", "")]),
-               OMP_WAIT_POLICY="PASSIVE", VECSKETCH_RASTER_BACKEND="torch")  # fmt: skip
-    return env
-
-
 def test_sigterm_in_chunk_2_then_resume_gives_the_uninterrupted_result(clip_dirs, whole, tmp_path):
     out = tmp_path / "out"
     command = [sys.executable, "-m", "vecsketch", *_sketch(clip_dirs, out), "--quiet"]
-    proc = subprocess.Popen(command, env=_env(tmp_path), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
-    ckpt = out / "checkpoints" / "chunk_001" / "sketch.pt"
-    try:
-        while not ckpt.exists() and proc.poll() is None:  # chunk 2's main phase has started
-            time.sleep(0.01)
-        assert proc.poll() is None, proc.communicate()[1]
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err
+    # chunk 2's main phase has started when its checkpoint appears
+    code, err = sigterm_when(command, fresh_env(tmp_path),
+                             out / "checkpoints" / "chunk_001" / "sketch.pt")  # fmt: skip
+    assert code == 130, err
     assert "run the same command with --resume to continue" in err
     assert (out / "checkpoints" / "chunk_000" / "result.pt").is_file()
     assert not (out / "checkpoints" / "chunk_001" / "result.pt").exists()  # stopped inside it
-    r = subprocess.run([*command, "--resume"], env=_env(tmp_path), capture_output=True,
+    r = subprocess.run([*command, "--resume"], env=fresh_env(tmp_path), capture_output=True,
                        text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert torch.equal(SketchVideo.load(out / "sketch.npz").points,

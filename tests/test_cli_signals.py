@@ -3,16 +3,14 @@ killed mid-run, then ``--resume`` finishes with the result of a run that was nev
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 
+from spawned import fresh_env, sigterm_when
 from vecsketch import SketchVideo, export
 from vecsketch.checkpoint import load_checkpoint
 from vecsketch.cli import main
@@ -38,18 +36,8 @@ def frames(tmp_path_factory) -> Path:
 
 
 def _env(tmp: Path) -> dict[str, str]:
-    """The environment of a fresh process: no CLIP weights, its own flow cache, this source,
-    the reference's rasterizer."""
-    env = {
-        k: v
-        for k, v in os.environ.items()
-        if k not in ("VECSKETCH_CLIP_WEIGHTS", "VECSKETCH_DEBUG")
-    }
-    src = str(Path(__file__).resolve().parents[1] / "src")
-    env.update(HOME=str(tmp / "home"), VECSKETCH_CACHE=str(tmp / "cache"),
-               PYTHONPATH=os.pathsep.join([src, env.get("PYTHONPATH", "")]),
-               OMP_WAIT_POLICY="PASSIVE", VECSKETCH_RASTER_BACKEND=BACKEND)  # fmt: skip
-    return env
+    """The environment of a fresh process, with the reference's rasterizer."""
+    return fresh_env(tmp, backend=BACKEND)
 
 
 def _command(frames: Path, out: Path, *extra: str) -> list[str]:
@@ -96,19 +84,9 @@ def test_two_runs_with_the_same_options_are_identical(reference, frames, tmp_pat
 def test_sigterm_saves_and_resume_finishes_the_same_sketch(reference, frames, tmp_path):
     out = tmp_path / "out"
     ckpt = out / "checkpoints" / "sketch.pt"
-    proc = subprocess.Popen(_command(frames, out), env=_env(tmp_path), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
-    try:
-        while not ckpt.exists() and proc.poll() is None:  # written when the main phase starts
-            time.sleep(0.01)
-        assert proc.poll() is None, proc.communicate()[1]
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err
+    # the checkpoint is written when the main phase starts
+    code, err = sigterm_when(_command(frames, out), _env(tmp_path), ckpt)
+    assert code == 130, err
     assert "run the same command with --resume to continue" in err
     assert "Traceback" not in err
     state = load_checkpoint(ckpt)

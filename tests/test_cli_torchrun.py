@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from spawned import fresh_env
 from vecsketch import SketchVideo, export
 from vecsketch.data import synthetic_clip
 
@@ -26,26 +27,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env(tmp: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("VECSKETCH_CLIP_WEIGHTS", "WORLD_SIZE", "RANK")}
-    src = str(Path(__file__).resolve().parents[1] / "src")
-    env.update(HOME=str(tmp / "home"), VECSKETCH_CACHE=str(tmp / "cache"), OMP_WAIT_POLICY="PASSIVE",
-               PYTHONPATH=os.pathsep.join([src, env.get("PYTHONPATH", "")]),
-               VECSKETCH_RASTER_BACKEND="torch")  # fmt: skip
-    return env
-
-
 def test_torchrun_two_processes_equal_one(tmp_path):
     frames = tmp_path / "frames"
     export.write_png_frames(synthetic_clip(frames=6, size=32).frames, frames)
     one = subprocess.run([sys.executable, "-m", "vecsketch", "sketch", str(frames), "--out",
-                          str(tmp_path / "one"), *ARGS], env=_env(tmp_path),
+                          str(tmp_path / "one"), *ARGS], env=fresh_env(tmp_path),
                          capture_output=True, text=True, timeout=600)  # fmt: skip
     assert one.returncode == 0, one.stderr
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
                           "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
                           "-m", "vecsketch", "sketch", str(frames), "--out", str(tmp_path / "two"),
-                          *ARGS], env=_env(tmp_path), capture_output=True, text=True,
+                          *ARGS], env=fresh_env(tmp_path), capture_output=True, text=True,
                          timeout=600)  # fmt: skip
     assert two.returncode == 0, two.stderr[-3000:]
     a = SketchVideo.load(tmp_path / "one" / "sketch.npz")
@@ -58,7 +50,7 @@ def test_torchrun_two_processes_equal_one(tmp_path):
 
 
 def _cli_worker(rank: int, port: int, frames: str, out: str, tmp: str) -> None:
-    env = _env(Path(tmp))
+    env = fresh_env(Path(tmp))
     env.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
                MASTER_PORT=str(port))  # fmt: skip
     os.environ.update(env)

@@ -17,7 +17,7 @@ tensors, NCCL for CUDA tensors (one process per GPU).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -131,6 +131,34 @@ def is_main_process(process_group: Any = "auto") -> bool:
     return rank_world(process_group)[0] == 0
 
 
+def _flat_per_dtype(
+    tensors: Sequence[torch.Tensor],
+    collective: Callable[[torch.Tensor], object],
+    *,
+    bools_as_uint8: bool = False,
+) -> None:
+    """Run ``collective(flat)`` (in place) once per dtype on the tensors of that dtype
+    concatenated flat, then copy the result back into each tensor (in place, no autograd).
+
+    One collective per dtype instead of one per tensor: the latency of a collective, not its
+    size, dominates for the many small tensors of a step. ``bools_as_uint8``: bool tensors
+    travel as uint8 (backends such as NCCL have no bool type).
+    """
+    by_dtype: dict[torch.dtype, list[torch.Tensor]] = {}
+    for t in tensors:
+        by_dtype.setdefault(t.dtype, []).append(t)
+    for dtype, same in by_dtype.items():
+        wire = torch.uint8 if bools_as_uint8 and dtype == torch.bool else dtype
+        flat = torch.cat([t.detach().reshape(-1).to(wire) for t in same])
+        collective(flat)
+        offset = 0
+        with torch.no_grad():
+            for t in same:
+                n = t.numel()
+                t.copy_(flat[offset : offset + n].view(t.shape).to(dtype))
+                offset += n
+
+
 def all_reduce_sum(tensors: Sequence[torch.Tensor], process_group: Any = "auto") -> None:
     """Sum each tensor over the group's processes, in place (every process gets the sums).
 
@@ -141,17 +169,7 @@ def all_reduce_sum(tensors: Sequence[torch.Tensor], process_group: Any = "auto")
     if group is None or not tensors:
         return
     dist = _dist()
-    by_dtype: dict[torch.dtype, list[torch.Tensor]] = {}
-    for t in tensors:
-        by_dtype.setdefault(t.dtype, []).append(t)
-    for same in by_dtype.values():
-        flat = torch.cat([t.reshape(-1) for t in same])
-        dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=group)
-        offset = 0
-        for t in same:
-            n = t.numel()
-            t.copy_(flat[offset : offset + n].view_as(t))
-            offset += n
+    _flat_per_dtype(tensors, lambda flat: dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=group))
 
 
 def all_reduce_gradients(
@@ -198,19 +216,8 @@ def broadcast_tensors(
     if group is None or not tensors:
         return
     dist = _dist()
-    by_dtype: dict[torch.dtype, list[torch.Tensor]] = {}
-    for t in tensors:
-        by_dtype.setdefault(t.dtype, []).append(t)
-    for dtype, same in by_dtype.items():
-        wire = torch.uint8 if dtype == torch.bool else dtype
-        flat = torch.cat([t.detach().reshape(-1).to(wire) for t in same])
-        dist.broadcast(flat, group=group, group_src=src)
-        offset = 0
-        with torch.no_grad():
-            for t in same:
-                n = t.numel()
-                t.copy_(flat[offset : offset + n].view(t.shape).to(dtype))
-                offset += n
+    _flat_per_dtype(tensors, lambda flat: dist.broadcast(flat, group=group, group_src=src),
+                    bools_as_uint8=True)  # fmt: skip
 
 
 def broadcast_module(module: torch.nn.Module, process_group: Any = "auto", *, src: int = 0) -> None:
