@@ -33,6 +33,7 @@ HOMES = {
     "silhouette": "contours.py",
     "distance_to_region": "contours.py",
     "region_from_alpha": "contours.py",
+    "object_region": "contours.py",
     "demo_sketch": "data/demo.py",
     "normalize": "clip/preprocess.py",
     "clip_normalize": None,  # only an alias of vecsketch.clip.normalize: defined nowhere
@@ -79,6 +80,7 @@ REEXPORTS = [
     ("vecsketch.losses.structure", "silhouette", "vecsketch.contours"),
     ("vecsketch.losses.region", "distance_to_region", "vecsketch.contours"),
     ("vecsketch.losses.region", "region_from_alpha", "vecsketch.contours"),
+    ("vecsketch.losses.region", "object_region", "vecsketch.contours"),
     ("vecsketch.losses", "distance_to_region", "vecsketch.contours"),
     ("vecsketch.losses", "region_from_alpha", "vecsketch.contours"),
     ("vecsketch.export.demo", "demo_sketch", "vecsketch.data"),

@@ -39,7 +39,7 @@ class SketchVideo:
         atlas, motion, base_widths: what the fit that made it built, when it was made by
             :meth:`VideoSketcher.fit <vecsketch.VideoSketcher.fit>` (else None): the trained
             :class:`~vecsketch.atlas.LayeredAtlas`, the clip's
-            :class:`~vecsketch.metrics.Motion`, and the (T, N) widths before the visibility fade
+            :class:`~vecsketch.motion.Motion`, and the (T, N) widths before the visibility fade
             (what a :class:`~vecsketch.StrokeAnchor` of the next chunk starts from). They stay
             in memory: :meth:`save` writes the strokes alone.
 

@@ -74,7 +74,7 @@ def initial_strokes(
         masks: (T, 1, H, W) bool object masks (sampling stays on the object), or None.
         atlas: the trained atlas (the warm-up maps through its ``map_foreground``); needed when
             ``warmup_steps > 0`` and not frame-wise.
-        motion: the clip's :class:`~vecsketch.metrics.Motion` to carry the strokes along, or
+        motion: the clip's :class:`~vecsketch.motion.Motion` to carry the strokes along, or
             None (the paper's copies).
         generator: random draws (on the frames' device).
         anchor: a :class:`~vecsketch.StrokeAnchor` whose last frame the strokes start from.

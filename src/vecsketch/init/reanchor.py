@@ -29,7 +29,7 @@ import torch
 
 from vecsketch._checks import describe, require_float, require_shape, require_tensor
 from vecsketch.bezier import evaluate
-from vecsketch.contours import distance_to_region
+from vecsketch.contours import contour_map, distance_to_region
 from vecsketch.flow import sample_bilinear
 
 __all__ = [
@@ -193,9 +193,6 @@ class Contours:
             >>> tuple(c.maps.shape), bool((c.distance[c.maps > 0.5] == 0).all())
             ((2, 1, 32, 32), True)
         """
-        from vecsketch.losses.region import distance_to_region
-        from vecsketch.losses.structure import contour_map
-
         maps = contour_map(targets, masks)
         return cls(maps, distance_to_region(maps > 0.5).to(targets.device))
 
@@ -209,7 +206,7 @@ class ReanchorPolicy:
         config: a :class:`~vecsketch.SketchConfig` (the ``reanchor_*`` settings, the stroke
             length of a new stroke).
         contours: the run's :class:`Contours`.
-        motion: the clip's :class:`~vecsketch.metrics.Motion` (new strokes are tracked along it).
+        motion: the clip's :class:`~vecsketch.motion.Motion` (new strokes are tracked along it).
         widths: (T, N) widths to render the ink with; colors: (N, 4) RGBA.
         process_group: distributed, every process continues from rank 0's choice.
 

@@ -30,7 +30,7 @@ Fields (all optional):
 - ``extras``: dict, anything else a custom loss wants.
 - ``atlas``: the run's trained :class:`~vecsketch.atlas.LayeredAtlas` (frozen; its
   ``map_foreground(xy, t)`` gives atlas coordinates), or None in the frame-wise baseline.
-- ``motion``: the clip's :class:`~vecsketch.metrics.Motion` (checked optical flow between
+- ``motion``: the clip's :class:`~vecsketch.motion.Motion` (checked optical flow between
   neighbouring frames), or None.
 
 Losses whose value depends on the images (they require ``rendered``) return the *mean* over the

@@ -200,7 +200,7 @@ def loss_terms(
         semantic: the semantic term (None: no semantic term). Its weight is
             :func:`semantic_weight`.
         atlas: the trained atlas (its ``map_foreground`` drives the consistency term), or None.
-        motion: the clip's :class:`~vecsketch.metrics.Motion` (the flow-chain term), or None.
+        motion: the clip's :class:`~vecsketch.motion.Motion` (the flow-chain term), or None.
         region: (T, 1, H, W) bool region of the object (the region term), or None.
         consistency: a loss to use instead of ``ConsistencyLoss(atlas.map_foreground)``.
         extra: more terms, name -> (loss, weight); weight 0 leaves a term out.
@@ -217,7 +217,7 @@ def loss_terms(
     """
     from vecsketch.init.initial import new_stroke_length
     from vecsketch.losses.anchor import AnchorLoss
-    from vecsketch.losses.atlas import ConsistencyLoss
+    from vecsketch.losses.consistency import ConsistencyLoss
     from vecsketch.losses.motion import MotionConsistencyLoss
     from vecsketch.losses.region import ObjectRegionLoss
     from vecsketch.losses.shape import StrokeShapeLoss
