@@ -39,6 +39,7 @@ HOMES = {
     "clip_normalize": None,  # only an alias of vecsketch.clip.normalize: defined nowhere
     "_cv2": None,  # the lazy OpenCV import is vecsketch._opencv.require_cv2
     "require_cv2": "_opencv.py",
+    "moved_names": "_deprecated.py",
     "_check_points": "losses/base.py",
     "_check_reduction": "losses/base.py",
     "_check_image_inputs": "losses/base.py",

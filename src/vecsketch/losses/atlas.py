@@ -8,35 +8,19 @@ without a warning.
 
 from __future__ import annotations
 
-import warnings
-
+from vecsketch._deprecated import moved_names
 from vecsketch.losses import base, consistency
 
-#: old name -> the module that holds it now
+#: old name -> (its home, its name there)
 _MOVED = {
-    "ConsistencyLoss": consistency,
-    "WarmupLoss": consistency,
-    "map_points": consistency,
-    "Mapping": consistency,
-    "_check_mapping": consistency,
-    "_check_points": base,
-    "_check_reduction": base,
+    "ConsistencyLoss": (consistency, "ConsistencyLoss"),
+    "WarmupLoss": (consistency, "WarmupLoss"),
+    "map_points": (consistency, "map_points"),
+    "Mapping": (consistency, "Mapping"),
+    "_check_mapping": (consistency, "_check_mapping"),
+    "_check_points": (base, "_check_points"),
+    "_check_reduction": (base, "_check_reduction"),
 }
 
-__all__ = sorted(n for n in _MOVED if not n.startswith("_") and n != "Mapping")
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        home = _MOVED[name]
-        warnings.warn(
-            f"vecsketch.losses.atlas.{name} is deprecated: use {home.__name__}.{name}",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return getattr(home, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_MOVED])
+__getattr__, __dir__ = moved_names(__name__, _MOVED)
+__all__ = [n for n in _MOVED if not n.startswith("_") and n != "Mapping"]

@@ -10,31 +10,16 @@ home, so that users' code written against this path keeps running:
 
 from __future__ import annotations
 
-import warnings
-
 from vecsketch import imaging
+from vecsketch._deprecated import moved_names
 
-#: old name -> name in vecsketch.imaging
+#: old name -> (its home, its name there)
 _MOVED = {
-    "gaussian_blur": "gaussian_blur",
-    "gaussian_kernel1d": "gaussian_kernel1d",
-    "gradient_magnitude": "gradient_magnitude",
-    "luminance": "luma",
+    "gaussian_blur": (imaging, "gaussian_blur"),
+    "gaussian_kernel1d": (imaging, "gaussian_kernel1d"),
+    "gradient_magnitude": (imaging, "gradient_magnitude"),
+    "luminance": (imaging, "luma"),
 }
 
-__all__ = sorted(_MOVED)
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        warnings.warn(
-            f"vecsketch.losses.filters.{name} is deprecated: use vecsketch.imaging.{_MOVED[name]}",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return getattr(imaging, _MOVED[name])
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_MOVED])
+__getattr__, __dir__ = moved_names(__name__, _MOVED)
+__all__ = list(_MOVED)
