@@ -8,13 +8,13 @@
 - fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object, and
   the edge recall: object edges within 3 px of ink) and
   :func:`clip_similarity` (CLIP embeddings, when weights are available);
-- the "Canny edges per frame" baseline :func:`canny_sketch`;
+- the "Canny edges per frame" baseline :func:`canny_sketch` and the HED one :func:`hed_sketch`;
 - :func:`evaluate` (every metric that applies, as floats) and :func:`format_table`.
 
 Definitions, what each rewards and misses: ``docs/metrics.md``.
 """
 
-from vecsketch.metrics.baselines import canny_sketch
+from vecsketch.metrics.baselines import canny_sketch, hed_sketch
 from vecsketch.metrics.fidelity import (
     DEFAULT_CANNY,
     DEFAULT_ON_OBJECT_DILATE,
@@ -71,6 +71,7 @@ __all__ = [
     "evaluate",
     "flicker",
     "format_table",
+    "hed_sketch",
     "ink",
     "motion_from_affine",
     "motion_from_callable",
