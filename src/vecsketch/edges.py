@@ -162,12 +162,14 @@ def hed_weights_path(path: str | os.PathLike | None = None) -> Path:
     path = require_path_or_none("path", path)
     if path is not None:
         if not Path(path).is_file():
-            raise FileNotFoundError(f"HED weights file {path!r} (path=) does not exist")
+            raise FileNotFoundError(f"HED weights file {path!r} (path=) does not exist or is not a file")
         return Path(path)
     env = os.environ.get(WEIGHTS_ENV_VAR)
     if env:
         if not Path(env).is_file():
-            raise FileNotFoundError(f"HED weights file {env!r} (${WEIGHTS_ENV_VAR}) does not exist")
+            raise FileNotFoundError(
+                f"HED weights file {env!r} (${WEIGHTS_ENV_VAR}) does not exist or is not a file"
+            )
         return Path(env)
     found = _package_weights()
     if found is None:
