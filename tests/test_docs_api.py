@@ -27,6 +27,7 @@ MODULES = (
     "vecsketch.interrupt", "vecsketch.sketch_video", "vecsketch.config", "vecsketch.sketcher",
     "vecsketch.phases", "vecsketch.optimize",
     "vecsketch.outputs",
+    "vecsketch.edges",
 )  # fmt: skip
 
 _RUNNER = r"""
