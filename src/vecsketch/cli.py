@@ -273,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the clip's masks (then the clip is cropped as for sketching)",
     )
     _add_application_options(ap_)
+    ap_.add_argument("--lottie", metavar="OUT.json",
+                     help="also write the sketch (after the applications) as a Lottie animation "
+                     "to OUT.json (--out gets sketch.json in any case)")  # fmt: skip
     return ap
 
 
@@ -288,7 +291,7 @@ def _setup_threads(n: int) -> None:
 # What the commands write into --out, by name relative to it: files, and folders with the names
 # of the files written there (anything else in --out is the user's and is never removed).
 _OUTPUT_FILES = (
-    "sketch.npz", "sketch.svg", "sketch.mp4", "sketch.webm", "sketch.gif",
+    "sketch.npz", "sketch.svg", "sketch.json", "sketch.mp4", "sketch.webm", "sketch.gif",
     "input.mp4", "input.webm", "input.gif", "overlay.mp4", "overlay.webm", "overlay.gif",
     "preview.png", "index.html", "atlas.pt", "on_background.mp4", "on_background.gif",
 )  # fmt: skip
@@ -759,6 +762,10 @@ def cmd_apply(args) -> int:
             paths = _export_streamed(video, out, clip, background, False, DEFAULT_CHUNK_FRAMES)
         else:
             paths = _export(video, out, clip, background, False)
+        if args.lottie:
+            from vecsketch.export import export_lottie
+
+            paths["lottie_file"] = export_lottie(video, args.lottie)
     _print_outputs(paths, out)
     if long:
         print(f"long sketch ({video.num_frames} frames): no GIFs (they are assembled in memory)")

@@ -23,6 +23,10 @@ __all__ = ["SketchVideo"]
 
 _FORMAT = "vecsketch.SketchVideo"
 _VERSION = 1
+#: What ``SketchVideo._repr_html_`` shows: set to :func:`vecsketch.notebook.video_html` when
+#: vecsketch is imported. The player builds on vecsketch.export, which imports this module, so
+#: importing it here (even inside the method) would be an import cycle.
+_html_view: Any = None
 
 
 @dataclass
@@ -141,6 +145,13 @@ class SketchVideo:
             out.append(render_strokes(pts[sel], ws[sel], cols.expand(len(sel), -1, -1),
                                       height=H, width=W, background=bg))  # fmt: skip
         return torch.cat(out) if out else torch.empty(0, 3, H, W, dtype=pts.dtype)
+
+    def _repr_html_(self) -> str:
+        """The animated sketch inline in a notebook: the SMIL SVG with play/pause and a frame
+        slider (:func:`vecsketch.notebook.video_html`)."""
+        if _html_view is None:  # only while vecsketch/__init__ is still running
+            raise RuntimeError("vecsketch.notebook is not imported: import vecsketch first")
+        return _html_view(self)
 
     # ---------------------------------------------------------------- files
 

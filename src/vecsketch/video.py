@@ -14,7 +14,10 @@ masks ``(T, 1, H, W)`` bool, pixel (i, j) has its centre at (x, y) = (j + 0.5, i
 
 from __future__ import annotations
 
+import base64
 import contextlib
+import html
+import io
 import logging
 import math
 import os
@@ -157,6 +160,38 @@ class Clip:
             frames=self.frames.to(device=device, dtype=dtype),
             masks=None if self.masks is None else self.masks.to(device),
         )
+
+    #: Frames in the notebook strip, and their displayed height in pixels (at most).
+    _STRIP_FRAMES = 6
+    _STRIP_HEIGHT = 96
+
+    def _repr_html_(self) -> str:
+        """A strip of a few evenly spaced frames, inline PNGs (downscaled), in a notebook."""
+        from PIL import Image
+
+        T = self.num_frames
+        k = min(self._STRIP_FRAMES, T)
+        idx = sorted({round(i * (T - 1) / max(k - 1, 1)) for i in range(k)})
+        f = min(1.0, self._STRIP_HEIGHT / self.height)
+        size = (max(1, round(self.width * f)), max(1, round(self.height * f)))
+        imgs = []
+        for t in idx:
+            im = Image.fromarray(np.ascontiguousarray(to_uint8(self.frames[t])))
+            if im.size != size:
+                im = im.resize(size, Image.Resampling.LANCZOS)  # downscale, antialiased
+            buf = io.BytesIO()
+            im.save(buf, format="PNG")
+            uri = "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+            imgs.append(f'<img src="{uri}" width="{size[0]}" height="{size[1]}" '
+                        f'alt="frame {t}" title="frame {t}" style="margin-right:2px">')  # fmt: skip
+        about = f"Clip: {T} frames, {self.width}x{self.height}, {self.fps:g} fps"
+        about += ", with masks" if self.has_masks else ", no masks"
+        if self.source:
+            about += f", from {self.source}"
+        about += "; frames " + ", ".join(str(t) for t in idx)
+        return (f'<div class="vecsketch-clip" style="font:12px sans-serif">'
+                f'<div style="white-space:nowrap;overflow-x:auto">{"".join(imgs)}</div>'
+                f"<div>{html.escape(about)}</div></div>")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- reading

@@ -4,6 +4,7 @@ Outputs (docs/export.md):
 
 - :func:`animated_svg` / :func:`animated_svg_string`: one SVG that plays in browsers (SMIL).
 - :func:`frame_svgs` / :func:`frame_svg_string`: one editable static SVG per frame.
+- :func:`export_lottie` / :func:`lottie_dict`: Lottie JSON (lottie-web, mobile players, rlottie).
 - :func:`render`: strokes and fills of frames, by our rasterizer (what every raster export shows).
 - :func:`write_png_frames`, :func:`write_mp4`, :func:`write_webm`, :func:`write_gif`: previews.
 - :func:`overlay_frames`: the sketch over the clip's frames; :func:`contact_sheet`: one picture.
@@ -43,6 +44,7 @@ from vecsketch.export.fills import (
 )
 from vecsketch.export.frame_svg import frame_svg_string, frame_svgs
 from vecsketch.export.html import html_page
+from vecsketch.export.lottie import export_lottie, lottie_dict
 from vecsketch.export.previews import (
     MovieWriter,
     gif_durations,
@@ -59,6 +61,7 @@ from vecsketch.export.space import estimate_run_bytes, require_free_space
 __all__ = [
     "animated_svg", "animated_svg_string", "key_times",
     "frame_svgs", "frame_svg_string",
+    "export_lottie", "lottie_dict",
     "render",
     "write_png_frames", "write_mp4", "write_webm", "write_gif", "gif_durations", "MovieWriter",
     "overlay_frames", "on_background", "contact_sheet",

@@ -4,6 +4,7 @@ Layout of ``out_dir`` (keys of the returned dict in brackets)::
 
     sketch.npz        [npz]         the SketchVideo itself, lossless (fills in its meta)
     sketch.svg        [svg]         animated SVG (SMIL), plays in browsers
+    sketch.json       [lottie]      Lottie animation (lottie-web, iOS/Android players, rlottie)
     svg/frame_00000.svg ... [svg_frames]  one editable SVG per frame (folder)
     png/frame_00000.png ... [png]         our rendering of each frame (folder)
     sketch.mp4        [mp4]         H.264 with the ``video`` extra (every player), else mp4v
@@ -39,6 +40,7 @@ from vecsketch.export.composite import contact_sheet, overlay_frames
 from vecsketch.export.fills import require_video
 from vecsketch.export.frame_svg import frame_svgs
 from vecsketch.export.html import html_page
+from vecsketch.export.lottie import export_lottie
 from vecsketch.export.previews import (
     MovieWriter,
     mp4_codec,
@@ -53,7 +55,7 @@ from vecsketch.video import Clip, write_image
 
 __all__ = ["export_all", "export_streamed", "FORMATS", "DEFAULT_FORMATS", "STREAMED_FORMATS"]
 
-FORMATS = ("npz", "svg", "svg_frames", "png", "mp4", "webm", "gif", "preview", "html")
+FORMATS = ("npz", "svg", "lottie", "svg_frames", "png", "mp4", "webm", "gif", "preview", "html")
 DEFAULT_FORMATS = FORMATS
 #: What :func:`export_streamed` writes: all but the GIFs (Pillow holds every frame of a GIF).
 STREAMED_FORMATS = tuple(f for f in FORMATS if f != "gif")
@@ -135,6 +137,8 @@ def export_all(
                 step("npz", video.save, out_dir / "sketch.npz")
             elif f == "svg":
                 step("svg", animated_svg, video, out_dir / "sketch.svg")
+            elif f == "lottie":
+                step("lottie", export_lottie, video, out_dir / "sketch.json")
             elif f == "svg_frames":
                 bar.set_postfix_str(f)
                 frame_svgs(video, out_dir / "svg")
@@ -238,6 +242,8 @@ def export_streamed(
             out["npz"] = video.save(out_dir / "sketch.npz")
         elif f == "svg":
             out["svg"] = animated_svg(video, out_dir / "sketch.svg")
+        elif f == "lottie":
+            out["lottie"] = export_lottie(video, out_dir / "sketch.json")
         elif f == "svg_frames":
             frame_svgs(video, out_dir / "svg")
             out["svg_frames"] = out_dir / "svg"
