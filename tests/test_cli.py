@@ -32,7 +32,7 @@ def quick_demo(tmp_path_factory) -> Path:
 
 
 def test_demo_quick_writes_every_output(quick_demo: Path, capsys) -> None:
-    for name in ("sketch.npz", "sketch.svg", "sketch.mp4", "sketch.gif", "sketch.webm", "index.html",
+    for name in ("sketch.npz", "sketch.svg", "sketch.json", "sketch.mp4", "sketch.gif", "sketch.webm", "index.html",
                  "input.mp4", "overlay.mp4", "atlas.pt", "atlas/psnr.json"):  # fmt: skip
         assert (quick_demo / name).stat().st_size > 0, name
     video = SketchVideo.load(quick_demo / "sketch.npz")

@@ -25,6 +25,7 @@ MODULES = (
     "vecsketch.metrics", "vecsketch.data", "vecsketch.distributed", "vecsketch.long_clip",
     "vecsketch.atomic", "vecsketch.checkpoint", "vecsketch.interrupt", "vecsketch.sketch_video",
     "vecsketch.config", "vecsketch.sketcher", "vecsketch.phases", "vecsketch.optimize",
+    "vecsketch.notebook",
 )  # fmt: skip
 
 _RUNNER = r"""

@@ -456,7 +456,7 @@ def test_export_all_writes_everything(tmp_path):
     v = E.fill_closed(moving_video(T=3, N=3), "orange")
     clip = torch.rand(3, 3, 48, 64)
     out = E.export_all(v, tmp_path / "out", clip=clip, progress=False)
-    assert list(out) == ["npz", "svg", "svg_frames", "png", "mp4", "webm", "gif", "input_mp4",
+    assert list(out) == ["npz", "svg", "lottie", "svg_frames", "png", "mp4", "webm", "gif", "input_mp4",
                          "input_webm", "input_gif", "overlay_mp4", "overlay_webm", "overlay_gif",
                          "preview", "html"]  # fmt: skip
     for key, p in out.items():

@@ -181,3 +181,18 @@ def test_rlottie_hides_a_stroke_faded_to_zero_width():
     assert (1 - theirs[0]).mean() > 0.02  # frame 0 has ink
     assert np.abs(theirs[1] - 1.0).max() == 0.0  # frame 1 is blank, as our render is
     assert float((1 - E.render(v, [1])).abs().max()) == 0.0
+
+
+def test_cli_apply_writes_the_lottie_of_the_edited_sketch(tmp_path, capsys):
+    from vecsketch.cli import main
+
+    v = moving_video(T=3, N=2)
+    v.save(tmp_path / "in.npz")
+    out, extra = tmp_path / "out", tmp_path / "extra" / "anim.json"
+    rc = main(["apply", str(tmp_path / "in.npz"), "--out", str(out), "--scale", "2",
+               "--lottie", str(extra)])  # fmt: skip
+    assert rc == 0
+    doc = json.loads(extra.read_text())
+    assert (doc["w"], doc["h"], doc["op"]) == (128, 96, 3)  # the applications applied
+    assert json.loads((out / "sketch.json").read_text()) == doc
+    assert str(extra) in capsys.readouterr().out
