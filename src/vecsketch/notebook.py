@@ -92,6 +92,7 @@ def video_html(
     svg = _svg_element(animated_svg_string(video, background=background, scale=scale))
     uid = "vecsketch-" + uuid.uuid4().hex[:12]
     T, fps = video.num_frames, video.fps
+    fps_js = repr(fps) if math.isfinite(fps) else "Infinity"  # Python's 'inf' is no JS number
     caption = html.escape(
         f"{T} frame{'s' * (T != 1)} at {fps:g} fps, {video.num_strokes} strokes, "
         f"{video.width}x{video.height}"
@@ -107,7 +108,7 @@ def video_html(
   if (!root) return;
   var svg = root.querySelector("svg"), play = document.getElementById("{uid}-play"),
       slider = document.getElementById("{uid}-frame"), label = document.getElementById("{uid}-label");
-  var T = {T}, fps = {fps!r}, playing = true;
+  var T = {T}, fps = {fps_js}, playing = true;
   function frame() {{ return Math.floor(svg.getCurrentTime() * fps + 1e-6) % T; }}
   function update() {{ var f = frame(); slider.value = f; label.textContent = "frame " + (f + 1) + " / " + T; }}
   play.onclick = function () {{

@@ -29,6 +29,7 @@ round-trips, so the JSON holds the video's float32/float64 values exactly).
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -86,11 +87,15 @@ def lottie_dict(video: SketchVideo) -> dict[str, Any]:
     Args:
         video: points (T, N, 4, 2), widths (T, N), colors (N, 4) straight RGBA, fps; fills in
             ``meta`` become a fill (``"fl"``) under the stroke.
+    Raises:
+        TypeError: ``video`` is not a SketchVideo. ValueError: its fps is infinite.
     Returns:
         The animation: ``w``/``h`` the canvas, ``fr`` the fps, frames ``ip = 0`` to ``op = T``,
         one shape layer per stroke.
     """
     require_video("video", video)
+    if not math.isfinite(video.fps):  # JSON has no infinity
+        raise ValueError(f"video.fps must be finite for a Lottie animation, got {video.fps}")
     T, N = video.num_frames, video.num_strokes
     pts = video.points.detach().cpu().double().tolist()
     ws = video.widths.detach().cpu().double().tolist()
