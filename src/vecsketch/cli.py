@@ -279,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the clip's masks (then the clip is cropped as for sketching)",
     )
     _add_application_options(ap_)
+    ap_.add_argument("--lottie", metavar="OUT.json",
+                     help="also write the sketch (after the applications) as a Lottie animation "
+                     "to OUT.json (--out gets sketch.json in any case)")  # fmt: skip
     return ap
 
 
@@ -862,6 +865,10 @@ def cmd_apply(args) -> int:
             paths = _export_streamed(video, out, clip, background, False, DEFAULT_CHUNK_FRAMES)
         else:
             paths = _export(video, out, clip, background, False)
+        if args.lottie:
+            from vecsketch.export import export_lottie
+
+            paths["lottie_file"] = export_lottie(video, args.lottie)
     _print_outputs(paths, out)
     if long:
         print(f"long sketch ({video.num_frames} frames): no GIFs (they are assembled in memory)")

@@ -84,6 +84,7 @@ _FORMAT = "vecsketch.outputs/1"
 EXPORT_NAMES: dict[str, str] = {
     "npz": "sketch.npz",
     "svg": "sketch.svg",
+    "lottie": "sketch.json",
     "svg_frames": "svg",
     "png": "png",
     **{f: f"sketch.{f}" for f in ("mp4", "webm", "gif")},
