@@ -2,10 +2,10 @@ import math
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from oracles import bernstein_eval, dense_closest_distance, polyline_length
+from oracles import bernstein_eval, dense_closest_distance, far_curve_distance, polyline_length
 from vecsketch import bezier
 
 # ----------------------------------------------------------------------------- strategies
@@ -245,6 +245,33 @@ def test_closest_point_huge_and_tiny_coordinates_are_finite():
         assert ((r.t >= 0) & (r.t <= 1)).all()
         oracle = dense_closest_distance(P, q)
         assert ((r.distance - oracle).abs() <= 1e-6 * scale).all()
+
+
+@settings(max_examples=10)  # the oracle takes a second or two
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 300.0),
+    far=st.sampled_from([(1,), (2,), (1, 2), (0,), (0, 1), (0, 1, 2)]),
+)
+def test_closest_point_with_far_control_points_matches_dense_sampling(seed, exponent, far):
+    """Some control points 1e3..1e301 px from the others: the distance of points near the
+    curve's near part (a parameter within 1e-15 of an end for 1e30, 1e-150 for 1e300) as dense
+    float64 sampling gives it (the unsplit search saw only the end points once)."""
+    g = torch.Generator().manual_seed(seed)
+    P = 5 + torch.rand(4, 2, generator=g, dtype=torch.float64) * 10  # a ray from here: 5+ px
+    angle = torch.rand(4, generator=g, dtype=torch.float64) * 2 * math.pi
+    size = 10.0 ** (exponent + torch.rand(4, generator=g, dtype=torch.float64))
+    for k in far:
+        P[k] += size[k] * torch.stack((angle[k].cos(), angle[k].sin()))
+    q = torch.rand(150, 2, generator=g, dtype=torch.float64) * 20
+    truth = far_curve_distance(P, q, 4.0, (0.0, 0.0, 20.0, 20.0))
+    got = bezier.closest_point(P, q)
+    near = truth < 4.0
+    assert near.sum() > 5
+    torch.testing.assert_close(got.distance[near], truth[near], atol=1e-6, rtol=0)
+    # the point is on the curve at that distance, and t is where it lies (to t's rounding)
+    torch.testing.assert_close((got.point - q).norm(dim=-1), got.distance, atol=1e-9, rtol=0)
+    assert ((got.t >= 0) & (got.t <= 1)).all()
 
 
 def test_closest_point_float32_and_broadcasting():

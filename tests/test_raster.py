@@ -6,9 +6,10 @@ import sys
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from oracles import far_curve_distance
 from vecsketch import render_strokes, render_strokes_reference
 from vecsketch.bezier import bounding_box, closest_point, subcurve
 from vecsketch.raster import FILTER_RADIUS, coverage
@@ -510,6 +511,130 @@ def test_line_from_far_outside_crosses_the_canvas(dtype, vertical):
         seg = torch.tensor([[mid, -10.0], [mid, 10.0], [mid, H + 10.0], [mid, H + 30.0]], dtype=F64)
     ref = render_strokes_reference(seg[None], width, height=H, width=W)
     torch.testing.assert_close(out.double(), ref, atol=_TOL[dtype], rtol=0)
+
+
+_FAR_SETS = {  # which control points lie far away (at least one end point stays near)
+    "P1": (1,), "P2": (2,), "P1 P2": (1, 2), "P0": (0,), "P0 P1": (0, 1), "P0 P1 P2": (0, 1, 2),
+}  # fmt: skip
+
+
+def _far_stroke(seed, exponent, far, H, W):
+    """(1, 4, 2) float64: control points in the middle half of the H x W canvas (a curve from
+    there leaves a few pixels of ink), those of ``far`` 10^exponent..10^(exponent + 1) px away
+    from there in random directions."""
+    g = torch.Generator().manual_seed(seed)
+    P = (0.25 + 0.5 * torch.rand(4, 2, generator=g, dtype=F64)) * torch.tensor([W, H], dtype=F64)
+    angle = torch.rand(4, generator=g, dtype=F64) * 2 * math.pi
+    size = 10.0 ** (exponent + torch.rand(4, generator=g, dtype=F64))
+    direction = torch.stack((angle.cos(), angle.sin()), -1)
+    for k in _FAR_SETS[far]:
+        P[k] = P[k] + size[k] * direction[k]
+    return P[None]
+
+
+def _sampled_truth(P, width, H, W):
+    """The image of one opaque black stroke over white, from the curve's distance by dense
+    float64 sampling (tests/oracles.py), with the renderer's profile."""
+    q = torch.stack(torch.meshgrid(torch.arange(W, dtype=F64) + 0.5, torch.arange(H, dtype=F64)
+                                   + 0.5, indexing="xy"), -1).reshape(-1, 2)  # fmt: skip
+    reach = width / 2 + FILTER_RADIUS
+    d = far_curve_distance(P[0], q, reach, (0.5, 0.5, W - 0.5, H - 0.5))
+    ink = coverage(d, torch.full_like(d, width)).reshape(H, W)
+    return (1.0 - ink).expand(3, H, W)
+
+
+@settings(max_examples=12)
+@given(
+    seed=st.integers(0, 10_000),
+    exponent=st.floats(3.0, 300.0),
+    far=st.sampled_from(sorted(_FAR_SETS)),
+    width=st.floats(0.5, 4.0),
+)
+def test_far_control_points_match_dense_sampling(raster_backend, seed, exponent, far, width):
+    """Control points 1e3..1e301 px away, any of them but one end point: the reference (it drew
+    only the end caps for a control point at 1e30 once) and this backend both draw what dense
+    float64 sampling of the curve says, to 1e-6 (the oracle's chords are within 1e-7 px)."""
+    P = _far_stroke(seed, exponent, far, _HB, _WB)
+    truth = _sampled_truth(P, width, _HB, _WB)
+    assert float((1 - truth[0]).sum()) > width  # an end point on the canvas: ink to get right
+    out = render_strokes(P, width, height=_HB, width=_WB)
+    torch.testing.assert_close(out, truth, atol=1e-6, rtol=0)
+    if raster_backend == "torch":  # the reference does not depend on the backend: once
+        ref = render_strokes_reference(P, width, height=_HB, width=_WB)
+        torch.testing.assert_close(ref, truth, atol=1e-6, rtol=0)
+
+
+def _scaled_fd(fn, P, gout, rel=1e-6):
+    """Finite differences of sum(fn(P) * gout) w.r.t. each coordinate, times max(1, |P|): the
+    change per relative change (a control point at 1e30 moves by 1e24)."""
+    out = torch.zeros_like(P)
+    for k in range(4):
+        for j in range(2):
+            h = rel * max(1.0, abs(float(P[0, k, j])))
+            up, down = P.clone(), P.clone()
+            up[0, k, j] += h
+            down[0, k, j] -= h
+            diff = ((fn(up) - fn(down)) * gout).sum()
+            out[0, k, j] = diff / (2 * rel) * (h / (rel * max(1.0, abs(float(P[0, k, j])))))
+    return out
+
+
+@pytest.mark.parametrize("seed, exponent, far", [(1, 30.0, "P1"), (2, 12.0, "P1 P2"),
+                                                 (3, 200.0, "P0 P1"), (4, 6.0, "P2")])  # fmt: skip
+def test_far_control_point_gradients_match_finite_differences(raster_backend, seed, exponent, far):
+    """The reference's gradients w.r.t. far control points, scaled by their size (what moving
+    one by a fraction of itself does), against finite differences of the same; this backend's
+    gradients w.r.t. the control points on the canvas against the reference's. (Not the far
+    ones: the backends take a pixel's Bernstein weights from its parameter t, which float64
+    rounds to 1e-16 near t = 1, where such a curve's near part may lie within 1e-100 of it;
+    those are exact only for a near part at t ~ 0, test_far_control_points_match_the_reference.)
+    """
+    P = _far_stroke(seed, exponent, far, _HB, _WB)
+    gout = torch.randn(3, _HB, _WB, generator=torch.Generator().manual_seed(seed), dtype=F64)
+    scale = P.abs().clamp_min(1.0)
+
+    def grad(fn):
+        x = P.clone().requires_grad_()
+        return torch.autograd.grad((fn(x) * gout).sum(), x)[0] * scale
+
+    def ref(x):
+        return render_strokes_reference(x, 2.5, height=_HB, width=_WB)[0]
+
+    want = grad(ref)
+    top = want.abs().max().item()
+    assert top > 1.0  # the stroke is on the canvas
+    if raster_backend == "torch":
+        fd = _scaled_fd(ref, P, gout)
+        torch.testing.assert_close(want, fd, atol=1e-5 * top, rtol=1e-5)
+    got = grad(lambda x: render_strokes(x, 2.5, height=_HB, width=_WB)[0])
+    near = (P[0].abs() <= max(_HB, _WB)).all(-1)  # the control points on the canvas
+    assert near.any()
+    torch.testing.assert_close(got[0, near], want[0, near], atol=1e-6 * top, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_one_control_point_at_1e30_draws_two_rays(dtype):
+    """Issue 19's case: P1 at x = 1e30, the others on a 64 px canvas. Near the canvas the curve
+    is two horizontal rays, from P0 and from P3 to the right edge (the reference drew only
+    their end caps). Every column past both end points' caps holds exactly two widths of ink
+    (the sampled profile conserves it), those between the caps one width."""
+    H = W = 64
+    width = 3.0
+    P = torch.tensor([[[16.0, 20.5], [1e30, 30.0], [30.0, 36.0], [48.0, 44.5]]], dtype=dtype)
+    reach = width / 2 + FILTER_RADIUS
+    for img in (render_strokes(P, width, height=H, width=W),
+                render_strokes_reference(P.double(), width, height=H, width=W)):  # fmt: skip
+        column_ink = (1.0 - img[0].double()).sum(0)  # red channel, unbatched
+        x = torch.arange(W, dtype=F64) + 0.5
+        tol = 1e-9 if dtype == F64 else 1e-5
+        torch.testing.assert_close(column_ink[x > 48 + reach], torch.full_like(x[x > 48 + reach],
+                                   2 * width), atol=tol, rtol=0)  # fmt: skip
+        between = (x > 16 + reach) & (x < 48 - reach)
+        torch.testing.assert_close(column_ink[between], torch.full_like(x[between], width),
+                                   atol=tol, rtol=0)  # fmt: skip
+        assert float(column_ink[x < 16 - reach].abs().max()) <= tol
+        # two rays of 48 and 16 px plus two round half caps: about 64 x 3 + 2.25 pi
+        assert abs(float(column_ink.sum()) - (64 * width + math.pi * width**2 / 4)) < 0.5
 
 
 def test_widths_beyond_float32_are_a_clear_error():

@@ -8,7 +8,10 @@ respect to the control points (and the query point where there is one) through p
 The closest point (:func:`closest_point`) is the piece the rasterizer's gradients rest on, so it is
 built to be robust rather than fast: dense sampling, every bracketed root of the distance's
 derivative refined by safeguarded Newton iterations in float64, and the best of all candidates
-(endpoints and samples included) kept. It never does worse than its own sampling.
+(endpoints and samples included) kept. It never does worse than its own sampling. A curve whose
+control points lie far from the query compared with its distance (a control point at 1e30 px, the
+rest on a canvas) is first subdivided around the query, so that the search only ever sees a piece
+of the query's scale (see :data:`RESOLVE`).
 """
 
 from __future__ import annotations
@@ -32,6 +35,21 @@ __all__ = [
     "ClosestPoint",
     "closest_point",
 ]
+
+#: :func:`closest_point` searches a curve (or a piece of it) whole when its control points lie
+#: within ``RESOLVE * max(1 px, gap)`` of the query, ``gap`` being the distance from the query to
+#: the control points' box (a lower bound of the curve's distance); a curve reaching farther is
+#: first halved around the query until every piece that can hold the closest point is that
+#: compact. Why: on a whole curve with a control point at 1e30 px, float64 holds neither its
+#: power-basis coefficients (absolute error ~1e14 px) nor the parameters of its part near the
+#: query (t within 1e-15 of an end, where t has steps of 1e-16, ~2 px of curve); de Casteljau
+#: halving is exact to rounding relative to each piece's own coordinates. 2^12 px keeps every
+#: curve of an ordinary canvas on the unsplit path (its results unchanged) while bounding the
+#: power basis' rounding by ~1e-12 px.
+RESOLVE = 2.0**12
+#: Most halvings around one query: enough to bring a piece spanning the whole float64 range down
+#: to a query's scale (each halving about halves a piece near the query).
+MAX_SPLIT_DEPTH = 1100
 
 
 def _check_curves(points: torch.Tensor, name: str = "points") -> torch.Tensor:
@@ -331,6 +349,96 @@ def _closest_t(points64: torch.Tensor, query64: torch.Tensor, samples: int, iter
     return torch.where(use_ref, t_ref, grid[i])
 
 
+def _box_gap(ctrl: torch.Tensor) -> torch.Tensor:
+    """Distance from the origin to the control box of (M, 4, 2) pieces (0 inside it): a lower
+    bound of the distance to the piece, which lies in its control hull. Overflow-free."""
+    gap = torch.maximum(ctrl.amin(1), -ctrl.amax(1)).clamp_min(0.0)  # per axis
+    return torch.hypot(gap[:, 0], gap[:, 1])
+
+
+def _needs_subdivision(ctrl: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+    """(M,) pieces (relative to their query) that reach beyond ``RESOLVE * max(1, gap)``."""
+    return ctrl.abs().amax(dim=(1, 2)) > RESOLVE * gap.clamp_min(1.0)
+
+
+def _halve(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """De Casteljau halving of (M, 4, C) control points (C coordinates, or C weights of the
+    original control points: the split is linear). Midpoints as a/2 + b/2, which never
+    overflows and has no cancellation for weights (all >= 0)."""
+    m1 = torch.add(x[:, :-1] * 0.5, x[:, 1:], alpha=0.5)
+    m2 = torch.add(m1[:, :-1] * 0.5, m1[:, 1:], alpha=0.5)
+    m3 = torch.add(m2[:, :1] * 0.5, m2[:, 1:], alpha=0.5)
+    left = torch.cat((x[:, :1], m1[:, :1], m2[:, :1], m3), 1)
+    right = torch.cat((m3, m2[:, 1:], m1[:, 2:], x[:, 3:]), 1)
+    return left, right
+
+
+def _closest_subdivided(rel: torch.Tensor, samples: int, iters: int):
+    """Closest points of far-reaching curves, by branch and bound on de Casteljau halves.
+
+    Args:
+        rel: (Q, 4, 2) float64 control points relative to their query (the query is the origin).
+    Returns:
+        ``t`` (Q,) the parameters; ``weights`` (Q, 4) the Bernstein weights of the original
+        control points at the closest point, computed through the pieces (to full relative
+        precision, where ``bernstein(t)`` would lose the (1 - t) of a t within 1e-15 of 1);
+        ``offset`` (Q, 2) the closest point minus the query, evaluated on its piece.
+
+    Every piece whose box is farther than the nearest end point seen so far (the curve passes
+    through its pieces' end points) is dropped: it cannot hold the closest point. The others
+    are halved until compact (:data:`RESOLVE`), then searched by :func:`_closest_t` in their own
+    parameter, and the best piece wins (ties: the first, so the result is deterministic).
+    """
+    Q, device = rel.shape[0], rel.device
+    owner = torch.arange(Q, device=device)
+    ctrl = rel
+    basis = torch.eye(4, dtype=rel.dtype, device=device).expand(Q, 4, 4)
+    t0 = torch.zeros(Q, dtype=rel.dtype, device=device)
+    dt = torch.ones_like(t0)
+    upper = torch.minimum(_norm2(ctrl[:, 0]), _norm2(ctrl[:, 3]))
+    leaves: list[tuple[torch.Tensor, ...]] = []
+    for depth in range(MAX_SPLIT_DEPTH + 1):
+        gap = _box_gap(ctrl)
+        alive = gap <= upper.index_select(0, owner)
+        split = alive & _needs_subdivision(ctrl, gap)
+        if depth == MAX_SPLIT_DEPTH:  # not reached with finite coordinates
+            split = torch.zeros_like(split)
+        keep = (alive & ~split).nonzero().view(-1)
+        leaves.append(tuple(x.index_select(0, keep) for x in (owner, t0, dt, ctrl, basis, gap)))
+        idx = split.nonzero().view(-1)
+        if idx.numel() == 0:
+            break
+        owner, t0, dt = (x.index_select(0, idx) for x in (owner, t0, dt))
+        left, right = _halve(ctrl.index_select(0, idx))
+        bl, br = _halve(basis.index_select(0, idx))
+        ctrl, basis = torch.cat((left, right)), torch.cat((bl, br))
+        dt = 0.5 * dt
+        owner, t0, dt = torch.cat((owner, owner)), torch.cat((t0, t0 + dt)), torch.cat((dt, dt))
+        ends = torch.minimum(_norm2(ctrl[:, 0]), _norm2(ctrl[:, 3]))
+        upper = upper.scatter_reduce(0, owner, ends, "amin")
+    owner, t0, dt, ctrl, basis, gap = (torch.cat(x) for x in zip(*leaves, strict=True))
+    keep = (gap <= upper.index_select(0, owner)).nonzero().view(-1)
+    owner, t0, dt, ctrl, basis = (x.index_select(0, keep) for x in (owner, t0, dt, ctrl, basis))
+    s = _closest_t(ctrl, torch.zeros_like(ctrl[:, 0]), samples, iters)
+    b = bernstein(s)  # (L, 4)
+    offset = torch.einsum("lj,ljc->lc", b, ctrl)
+    dist = _norm2(offset)
+    # the best piece of each query, the first one among equals
+    best = torch.full((Q,), torch.inf, dtype=rel.dtype, device=device)
+    best = best.scatter_reduce(0, owner, dist, "amin")
+    order = torch.arange(owner.shape[0], device=device)
+    first = torch.where(dist == best.index_select(0, owner), order, owner.shape[0])
+    pick = torch.full((Q,), owner.shape[0], device=device).scatter_reduce(0, owner, first, "amin")
+    t = (t0 + dt * s).clamp(0.0, 1.0).index_select(0, pick)
+    weights = torch.einsum("lj,ljk->lk", b, basis).index_select(0, pick)
+    return t, weights, offset.index_select(0, pick)
+
+
+def _norm2(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm of (..., 2) vectors, without overflow."""
+    return torch.hypot(v[..., 0], v[..., 1])
+
+
 def closest_point(
     points: torch.Tensor,
     query: torch.Tensor,
@@ -346,6 +454,11 @@ def closest_point(
         samples: grid intervals for bracketing (the answer is never worse than this sampling).
         iters: safeguarded Newton/bisection iterations per bracket (float64).
         chunk: queries processed at once (bounds memory).
+    Control points far from the query compared with the curve's distance (beyond
+    ``RESOLVE * max(1 px, distance)``) are handled by subdividing the curve around the query
+    first, so a curve with a control point at 1e30 px still gets its near part right; ``t`` is
+    then rounded to the dtype (a t within 1e-16 of 1 is 1), while ``point`` and the gradients
+    come from the piece and stay exact.
     Returns:
         :class:`ClosestPoint` ``(t, point, distance)`` with shapes (...), (..., 2), (...).
         ``distance`` and ``point`` are differentiable w.r.t. ``points`` and ``query``: the
@@ -376,12 +489,44 @@ def closest_point(
     with torch.no_grad():
         p64 = p.detach().reshape(-1, 4, 2).double()
         q64 = q.detach().reshape(-1, 2).double()
-        ts = [
-            _closest_t(p64[i : i + chunk], q64[i : i + chunk], samples, iters)
-            for i in range(0, p64.shape[0], chunk)
-        ]
-        t = (torch.cat(ts) if ts else p64.new_zeros(0)).reshape(batch).to(points.dtype)
-    point = torch.einsum("...j,...jc->...c", bernstein(t), p)
+        rel = p64 - q64[:, None]
+        far = _needs_subdivision(rel, _box_gap(rel)) if rel.numel() else rel.new_zeros(0).bool()
+        near_idx, far_idx = (~far).nonzero().view(-1), far.nonzero().view(-1)
+        t64 = p64.new_zeros(p64.shape[0])
+        if near_idx.numel():  # the whole-curve search, as it always was
+            pn, qn = p64.index_select(0, near_idx), q64.index_select(0, near_idx)
+            ts = [
+                _closest_t(pn[i : i + chunk], qn[i : i + chunk], samples, iters)
+                for i in range(0, pn.shape[0], chunk)
+            ]
+            t64[near_idx] = torch.cat(ts)
+        if far_idx.numel():
+            pf = rel.index_select(0, far_idx)
+            found = [
+                _closest_subdivided(pf[i : i + chunk], samples, iters)
+                for i in range(0, pf.shape[0], chunk)
+            ]
+            tf, wf, of = (torch.cat(x) for x in zip(*found, strict=True))
+            t64[far_idx] = tf
+        t = t64.reshape(batch).to(points.dtype)
+    weights = bernstein(t)
+    point = torch.einsum("...j,...jc->...c", weights, p)
+    if far_idx.numel():
+        # Far-reaching curves: the weights from the pieces (bernstein(t) of a t rounded near 1
+        # is off by far more than a pixel there) carry the gradient, and the value is the point
+        # on the piece the search found (the same weights' sum over control points 1e30 apart
+        # would cancel catastrophically). value + (x - x.detach()): exactly the value forward,
+        # exactly d x backward.
+        with torch.no_grad():
+            flat_w = weights.reshape(-1, 4).clone()
+            flat_w[far_idx] = wf.to(points.dtype)
+            value = point.detach().reshape(-1, 2).clone()
+            value[far_idx] = (q64.index_select(0, far_idx) + of).to(points.dtype)
+            is_far = torch.zeros(p64.shape[0], dtype=torch.bool, device=p64.device)
+            is_far[far_idx] = True
+        by_weights = torch.einsum("...j,...jc->...c", flat_w.reshape(weights.shape), p)
+        split_point = value.reshape(point.shape) + (by_weights - by_weights.detach())
+        point = torch.where(is_far.reshape(batch).unsqueeze(-1), split_point, point)
     diff = q - point
     d2 = (diff * diff).sum(-1)
     # sqrt with a zero (not NaN) gradient at 0: the direction is undefined there.
