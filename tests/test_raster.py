@@ -819,6 +819,20 @@ def _err(call, exc, match):
         (dict(background=torch.ones(3, 5, 5)), ValueError, r"background must be"),
         (dict(background=torch.full((3,), math.nan)), ValueError, r"background must be finite"),
         (dict(background="white"), TypeError, r"background must be a torch.Tensor"),
+        (dict(background=5.0), ValueError, r"background must be a grey level in \[0, 1\].*5\.0"),
+        (dict(background=-0.25), ValueError, r"background must be a grey level in \[0, 1\]"),
+        (dict(background=math.nan), ValueError, r"background must be a grey level .*nan"),
+        (
+            dict(background=torch.tensor([0.5, 1.2, 0.0])),
+            ValueError,
+            r"background must lie in \[0.0, 1.0\], got values in \[0, 1.2\]",
+        ),
+        (dict(background=torch.tensor(-1.0)), ValueError, r"background must lie in \[0.0, 1.0\]"),
+        (
+            dict(points=torch.zeros(3, 4, 2, device="meta")),
+            ValueError,
+            r"points are on the meta device, which holds shapes but no values",
+        ),
     ],
 )
 def test_bad_input(kwargs, exc, match):
@@ -829,6 +843,20 @@ def test_bad_input(kwargs, exc, match):
         exc,
         match,
     )
+
+
+def test_background_range_is_checked_by_the_reference_and_its_ends_are_accepted():
+    """[0, 1] is the range of a grey level or colour (the output of 5.0 reached 5): the reference
+    shares the check, and the ends themselves render as black and white."""
+    P = torch.tensor([[[2.0, 5.0], [4.0, 5.0], [6.0, 5.0], [8.0, 5.0]]], dtype=F64)
+    with pytest.raises(ValueError, match=r"background must be a grey level in \[0, 1\]"):
+        render_strokes_reference(P, 1.0, height=10, width=12, background=5.0)
+    with pytest.raises(ValueError, match=r"points are on the meta device"):
+        render_strokes_reference(P.to("meta"), 1.0, height=10, width=12)
+    for level in (0.0, 1.0, torch.tensor([0.0, 1.0, 0.0], dtype=F64)):
+        img = render_strokes(P, 1.0, height=10, width=12, background=level)
+        want = torch.as_tensor(level, dtype=F64).expand(3).reshape(3, 1)
+        torch.testing.assert_close(img[:, 0, :], want.expand(3, 12))  # the row far from the line
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")

@@ -96,7 +96,8 @@ def render_strokes(
         colors: (B, N, 4), (N, 4) or None: straight RGBA in [0, 1]; None = opaque black.
         height, width: canvas size in pixels (>= 1).
         background: a float (grey level), (3,) RGB, (3, H, W) or (B, 3, H, W): what the strokes
-            are composited over, in index order, with "over".
+            are composited over, in index order, with "over". A grey level or RGB colour must
+            lie in [0, 1] (a ValueError otherwise); images are composited over as given.
     Returns:
         (B, 3, H, W), or (3, H, W) for unbatched points; same dtype and device as ``points``.
 

@@ -128,6 +128,11 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
             f"points must have shape (B, N, 4, 2) or (N, 4, 2) (4 control points of 2 coordinates), "
             f"got {tuple(points.shape)}"
         )
+    if pts.device.type == "meta":  # every check below reads values, which meta tensors lack
+        raise ValueError(
+            "points are on the meta device, which holds shapes but no values; render_strokes "
+            "needs tensors with data (cpu or cuda)"
+        )
     require_finite("points", pts)
     B, N = pts.shape[0], pts.shape[1]
     dtype, device = pts.dtype, pts.device
@@ -188,8 +193,11 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
     if isinstance(background, bool):
         raise TypeError(f"background must be a float or a tensor, got {describe(background)}")
     if isinstance(background, (int, float)):
+        if not 0.0 <= float(background) <= 1.0:  # also NaN
+            raise ValueError(
+                f"background must be a grey level in [0, 1] (0 black, 1 white), got {background!r}"
+            )
         bg_color = torch.full((3,), float(background), dtype=dtype, device=device)
-        require_finite("background", bg_color)
     else:
         require_tensor("background", background)
         if not background.is_floating_point():
@@ -213,4 +221,6 @@ def prepare_scene(points, widths, colors, height, width, background) -> Scene:
                 f"({B}, 3, {height}, {width}), got {tuple(background.shape)}"
             )
         require_finite("background", bgt)
+        if bg_color is not None:  # a colour is a level per channel; images are taken as given
+            require_range("background", bg_color.detach(), 0.0, 1.0)
     return Scene(pts, w, c, bg_color, bg_image, height, width, batched)
