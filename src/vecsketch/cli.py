@@ -211,7 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     sk.add_argument("--device", default=d["device"],
                     help=f"cpu or cuda (default {default('device')})")  # fmt: skip
     sk.add_argument("--threads", type=_positive_int, default=1, metavar="N",
-                    help="CPU threads (default 1: fastest on small machines, see benchmarks)")  # fmt: skip
+                    help="CPU threads (default 1: fastest on small machines, see benchmarks); "
+                    "runs with the same options, N included, write the same sketch.svg and "
+                    "strokes (sketch.npz differs only in its recorded timings)")  # fmt: skip
     sk.add_argument("--checkpoint-every", type=_positive_int, default=d["checkpoint_every"],
                     metavar="K", help="steps between checkpoints in --out/checkpoints (default "
                     f"{default('checkpoint_every')}); Ctrl-C and SIGTERM save too")  # fmt: skip

@@ -80,7 +80,12 @@ class AtlasMapping(nn.Module):
         i0 = f.floor().long().clamp(0, self.norm.num_frames - 1)
         i1 = (i0 + 1).clamp(max=self.norm.num_frames - 1)
         w = (f - i0.to(f.dtype))[:, None, None]
-        return self.affine[i0] * (1 - w) + self.affine[i1] * w
+        # index_select, not self.affine[i0]: the backward of advanced indexing (index_put_ with
+        # accumulate) adds with atomics in parallel on CPU, in an order that changes from run to
+        # run with 2+ threads; index_select's (index_add_) adds in index order, the same bits
+        # as indexing gives with 1 thread.
+        a0, a1 = self.affine.index_select(0, i0), self.affine.index_select(0, i1)
+        return a0 * (1 - w) + a1 * w
 
     def forward(self, xyt: torch.Tensor) -> torch.Tensor:
         return self.split(xyt)[0]
