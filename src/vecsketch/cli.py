@@ -670,7 +670,10 @@ def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) ->
     _print_outputs(paths, out)
     if reader is not None:
         print(_LONG_NOTE.format(ck=out / _CHECKPOINTS))
-    print(f"done in {time.perf_counter() - t0:.0f} s")
+    print(f"done in {time.perf_counter() - t0:.0f} s; the results are in {out}")
+    # The last line names the one file to look at: the page shows everything side by side.
+    page = paths.get("html") or paths.get("svg") or out / "index.html"
+    print(f"open {page} in a browser")
     return 0
 
 
@@ -867,14 +870,25 @@ def _start_distributed(args) -> bool:
     return True
 
 
+def _version() -> str:
+    """The installed distribution's version (what pip installed, also for a wheel), else the
+    package's own ``__version__`` (a checkout on ``PYTHONPATH``, never installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vecsketch")
+    except PackageNotFoundError:
+        from vecsketch import __version__
+
+        return __version__
+
+
 def main(argv: list[str] | None = None) -> int:
     _one_line_warnings()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:
-        from vecsketch import __version__
-
-        print(f"vecsketch {__version__}")
+        print(f"vecsketch {_version()}")
         return 0
     if args.command is None:
         parser.print_help()

@@ -205,8 +205,8 @@ class SketchConfig:
         )
         if self.atlas_steps is None and self.atlas_seconds is None:
             raise ValueError("give the atlas a budget: atlas_steps, atlas_seconds or both")
-        self.seed = require_number("seed", self.seed, minimum=0, maximum=2**63,
-                                   exclusive_max=True, integer=True)  # fmt: skip
+        self.seed = int(require_number("seed", self.seed, minimum=0, maximum=2**63,
+                                       exclusive_max=True, integer=True))  # fmt: skip
         for name in _FLAGS:
             setattr(self, name, require_bool(name, getattr(self, name)))
         require_choice("width_method", self.width_method, ("paper", "reference"))
@@ -263,7 +263,7 @@ class SketchConfig:
         1 px, CLIPasso's initialisation, no flow, region, prior, re-anchoring or visibility.
         (The defaults differ where the benchmark on hard motion measured better: docs/method.md.)
         """
-        base = dict(
+        base: dict[str, Any] = dict(
             warmup_steps=300,
             track_init=False,
             w_semantic=200.0,

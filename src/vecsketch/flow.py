@@ -209,8 +209,7 @@ def compute_flow(
         a :class:`FlowField` of float32 CPU tensors (forward/backward (T-1, 2, H, W), masks
         (T-1, 1, H, W) bool).
     """
-    frames = getattr(frames, "frames", frames)
-    require_float("frames", require_tensor("frames", frames))
+    frames = require_float("frames", require_tensor("frames", getattr(frames, "frames", frames)))
     if frames.dim() != 4 or frames.shape[1] != 3 or frames.shape[0] < 2:
         raise ValueError(f"frames must have shape (T, 3, H, W) with T >= 2, got {describe(frames)}")
     if method not in METHODS:

@@ -552,7 +552,7 @@ def _strokes(doc, dtype: torch.dtype) -> SvgStrokes:
         if f.lower() not in ("none", "") and len(segs) == 1:
             frgba = parse_css_color(f, name=f"fill of {what}")
             fa = (frgba[3] if len(frgba) == 4 else 1.0) * _fraction(v, "fill-opacity", what)
-            fill = (*frgba[:3], fa * opacity)
+            fill = (frgba[0], frgba[1], frgba[2], fa * opacity)
             rules.add(str(v.get("fill-rule", "nonzero")).strip())
         for seg in segs:
             pts.append(seg)

@@ -377,7 +377,7 @@ def mask_square(masks: np.ndarray) -> tuple[int, int, int]:
     (rounded down to whole pixels), so it can extend past the frame; :func:`crop_pad` fills that
     part with white.
     """
-    union = masks.any(axis=0)
+    union = np.asarray(masks.any(axis=0))  # asarray: an array to type checkers too
     if not union.any():
         raise ValueError("crop='mask' needs at least one foreground pixel, but every mask is empty")
     rows = np.flatnonzero(union.any(axis=1))
@@ -680,9 +680,9 @@ def load_clip(
                 )
             mask_arrays.append(m)
 
-    union = None
+    union: np.ndarray | None = None
     if crop == "mask" and mask_arrays is not None:
-        union = np.stack(mask_arrays).any(axis=0)
+        union = np.asarray(np.stack(mask_arrays).any(axis=0))
     prep = _Preprocess(crop, size, h, w, union, mask_arrays is not None)
     if mask_arrays is None:
         images = [prep.image(im, None) for im in images]

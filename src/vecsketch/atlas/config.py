@@ -159,8 +159,8 @@ class AtlasConfig:
         self.color_skips = tuple(
             require_positive_int(f"color_skips[{i}]", v, minimum=0) for i, v in enumerate(skips)
         )
-        self.seed = require_number("seed", self.seed, minimum=0, maximum=2**63,
-                                   exclusive_max=True, integer=True)  # fmt: skip
+        self.seed = int(require_number("seed", self.seed, minimum=0, maximum=2**63,
+                                       exclusive_max=True, integer=True))  # fmt: skip
         for f in fields(self):
             if f.name.endswith("_weight") or f.name in _RATES:
                 setattr(self, f.name, require_number(f.name, getattr(self, f.name), minimum=0))
@@ -187,7 +187,7 @@ class AtlasConfig:
     @classmethod
     def nla(cls, **overrides: Any) -> AtlasConfig:
         """NLA's published architecture and loss weights (MLPs, lr 1e-4, 10,000 samples)."""
-        base = dict(
+        base: dict[str, Any] = dict(
             preset="nla",
             mapping_kind="mlp",
             alpha_kind="mlp",

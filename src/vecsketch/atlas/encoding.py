@@ -27,6 +27,9 @@ class PositionalEncoding(nn.Module):
     (without the raw input when ``include_input`` is False).
     """
 
+    # buffers (register_buffer): typed here for type checkers, which read Module.__getattr__
+    freqs: torch.Tensor
+
     def __init__(self, in_dim: int, num_frequencies: int, include_input: bool = True) -> None:
         super().__init__()
         for name, v, low in (("in_dim", in_dim, 1), ("num_frequencies", num_frequencies, 0)):
@@ -77,6 +80,9 @@ class GridEncoding(nn.Module):
     Input (..., D) with D = 2 or 3; output as described for ``reduce``. Differentiable in the
     input (piecewise (bi/tri)linear) and in the node values.
     """
+
+    # buffers (register_buffer): typed here for type checkers, which read Module.__getattr__
+    inv_bounds: torch.Tensor
 
     def __init__(
         self,

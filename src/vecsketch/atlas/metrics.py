@@ -184,7 +184,7 @@ def correspondence_error(
         raise ValueError(f"search must be 'mask', 'alpha' or 'all', got {search!r}")
     if max_points is not None:
         max_points = require_positive_int("max_points", max_points)
-    pairs = [tuple(int(v) for v in p) for p in pairs]
+    pairs = [tuple(int(v) for v in p) for p in pairs]  # type: ignore[misc]  # length checked below
     for p in pairs:
         if len(p) != 2 or not all(0 <= v < len(clip) for v in p):
             raise ValueError(

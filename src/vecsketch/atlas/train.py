@@ -18,7 +18,7 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -334,7 +334,7 @@ class _Trainer:
             xy, t = self._coords(idx)
             xyt = self.norm.xyt(xy, t)
             target = mappings[0].identity_target(xyt)
-            loss = sum(L.identity_loss(m(xyt), target) for m in mappings)
+            loss = cast(torch.Tensor, sum(L.identity_loss(m(xyt), target) for m in mappings))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -540,7 +540,7 @@ def fit_atlas(
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * decay
         parts = trainer.losses(i)
-        total = sum(trainer.weight(k) * v for k, v in parts.items())
+        total = cast(torch.Tensor, sum(trainer.weight(k) * v for k, v in parts.items()))
         opt.zero_grad(set_to_none=True)
         total.backward()
         if world > 1:

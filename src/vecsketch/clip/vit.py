@@ -210,7 +210,8 @@ class VisionTransformer(VisualTower):
         attn_std = self.width**-0.5
         proj_std = attn_std * (2 * layers) ** -0.5
         fc_std = (2 * self.width) ** -0.5
-        for block in self.transformer.resblocks:
+        blocks: list[Any] = list(self.transformer.resblocks)  # submodules reached by name
+        for block in blocks:
             nn.init.normal_(block.attn.in_proj_weight, std=attn_std)
             nn.init.normal_(block.attn.out_proj.weight, std=proj_std)
             nn.init.zeros_(block.attn.out_proj.bias)

@@ -235,7 +235,7 @@ def synthetic_clip(
         rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
         fg_affine[t, :, :2] = scale * rot
         fg_affine[t, :, 2] = centre
-        cam = pan * (tau - 0.5) if camera_motion else np.zeros(2)
+        cam = np.asarray(pan * (tau - 0.5)) if camera_motion else np.zeros(2)
         bg_affine[t, :, :2] = np.eye(2)
         bg_affine[t, :, 2] = -cam
         col = (

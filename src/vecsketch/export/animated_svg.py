@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 from vecsketch.atomic import write_text_atomic
@@ -71,7 +72,7 @@ def animated_svg_string(
     digits = digits_for(video.points.dtype)
     fills = get_fills(video)
     pts = video.points.detach().cpu().double().tolist()
-    ws = video.widths.detach().cpu()
+    ws: Any = video.widths.detach().cpu()  # a tensor, then its nested list
     varying = (ws != ws[:1]).any(0).tolist()  # (N,) whose width changes over time
     ws = ws.double().tolist()
     cols = video.colors.detach().cpu().double().tolist()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 
@@ -32,7 +33,7 @@ __all__ = ["recolor", "scale_widths", "resize", "fill_closed"]
 
 
 def _copy(video: SketchVideo, **changes) -> SketchVideo:
-    fields = dict(points=video.points, widths=video.widths, colors=video.colors,
+    fields: dict[str, Any] = dict(points=video.points, widths=video.widths, colors=video.colors,
                   height=video.height, width=video.width, fps=video.fps,
                   meta=copy.deepcopy(video.meta))  # fmt: skip
     fields.update(changes)
@@ -194,7 +195,7 @@ def fill_closed(
         fill_rgba = torch.cat([fill_rgba, torch.ones_like(fill_rgba[:, :1])], 1)
     closed = closed_strokes(video, tolerance=tolerance, loops=loops)
     chosen = closed.double().mean(0) >= min_fraction - 1e-12
-    table = {}
+    table: dict[int, Any] = {}
     old = get_fills(video)
     if old is not None:
         if old.rule != rule:

@@ -323,7 +323,7 @@ def _panel(label: str, rels: list[Path], out_dir: Path, width: int, inline_svg: 
     return f"<figure>{media}<figcaption>{caption}</figcaption></figure>"
 
 
-def _size(n: int) -> str:
+def _size(n: float) -> str:
     for unit in ("B", "kB", "MB"):
         if n < 1000 or unit == "MB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"

@@ -8,12 +8,13 @@ rendered frames (T, 3, H, W) float in [0, 1] (then ``fps`` is required for the m
 Codecs:
 
 - ``.mp4``: H.264 (High profile, yuv420p, ``+faststart``: the index first, so a browser starts
-  playing before the whole file is read) when the ``video`` extra is installed
-  (``pip install 'vecsketch[video]'``: ``imageio-ffmpeg``, whose wheel ships an ffmpeg binary
-  with libx264); raw RGB frames are piped to it. Plays in every browser and desktop player.
-  Without it the file is MPEG-4 Part 2 (``mp4v``, what the ``opencv-python-headless`` wheels
-  encode: they have no H.264 encoder), which desktop players play but Chromium and Firefox do
-  not; a log line says so once. ``codec=`` picks one explicitly; :func:`mp4_codec` reads back
+  playing before the whole file is read), by ``imageio-ffmpeg`` (a dependency of vecsketch: its
+  wheel ships an ffmpeg binary with libx264); raw RGB frames are piped to it. Plays in every
+  browser, phone and desktop player. Should the encoder be missing anyway (installed with
+  ``--no-deps``, or a platform without a bundled binary), the file is MPEG-4 Part 2 (``mp4v``,
+  what the ``opencv-python-headless`` wheels encode: they have no H.264 encoder), which desktop
+  players play but Chromium and Firefox do not; one warning per process says why and names the
+  install command. ``codec=`` picks one explicitly; :func:`mp4_codec` reads back
   which one a file holds.
 - ``.webm``: VP8 (``VP80``, OpenCV). Plays in every current browser.
 - ``.gif``: Pillow, adaptive 256-colour palette per frame, looping. GIF delays are whole
@@ -64,7 +65,7 @@ Source = SketchVideo | torch.Tensor
 
 #: ``codec=`` values of :func:`write_mp4`: "auto" is H.264 when imageio-ffmpeg is installed.
 MP4_CODECS = ("auto", "h264", "mp4v")
-_INSTALL = "pip install 'vecsketch[video]'"
+_INSTALL = "pip install imageio-ffmpeg (or: pip install 'vecsketch[video]')"
 _log = logging.getLogger("vecsketch")
 _state = {"told_mp4v": False}  # the mp4v fallback is reported once per process
 
@@ -229,7 +230,7 @@ class _CvSink:
         h, w = size
         with _quiet_native_stderr():
             self.writer = cv2.VideoWriter(
-                str(tmp), cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h)
+                str(tmp), cv2.VideoWriter.fourcc(*fourcc), float(fps), (w, h)
             )
         if not self.writer.isOpened():
             raise ValueError(
@@ -367,7 +368,7 @@ class MovieWriter:
         return self.path
 
     def _open(self, size: tuple[int, int]) -> None:
-        self._size = tuple(size)
+        self._size = (size[0], size[1])
         even = (size[0] + size[0] % 2, size[1] + size[1] % 2)
         self._stack = contextlib.ExitStack()
         tmp = self._stack.enter_context(atomic_target(self.path))
@@ -396,15 +397,25 @@ def _mp4_backend(codec: str) -> tuple[str, str]:
     if exe is not None:
         return "ffmpeg", exe
     if codec == "h264":
-        raise ImportError(f"codec='h264' needs imageio-ffmpeg: {_INSTALL}")
+        raise ImportError(f"codec='h264' needs {_missing_encoder()}")
     if codec == "auto" and not _state["told_mp4v"]:
-        _state["told_mp4v"] = True
+        _state["told_mp4v"] = True  # once per process: a run writes several movies
         _log.warning(
-            "vecsketch: writing .mp4 as MPEG-4 Part 2 (mp4v), which browsers do not play; "
-            "%s for H.264",
-            _INSTALL,
+            "vecsketch: writing .mp4 as MPEG-4 Part 2 (mp4v), which browsers and phones do not "
+            "play: H.264 needs %s",
+            _missing_encoder(),
         )
     return "cv2", "mp4v"
+
+
+def _missing_encoder() -> str:
+    """Why there is no H.264 encoder, and what installs or configures one."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return f"imageio-ffmpeg, which is not installed: {_INSTALL}"
+    return ("imageio-ffmpeg's ffmpeg binary, which this platform's imageio-ffmpeg lacks: set "
+            "IMAGEIO_FFMPEG_EXE to an ffmpeg built with libx264")  # fmt: skip
 
 
 def _ffmpeg_exe() -> str | None:

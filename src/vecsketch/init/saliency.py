@@ -96,7 +96,7 @@ def clip_saliency(
             x, size=(r, r), mode="bilinear", align_corners=False, antialias=h > r or w > r
         )
     with torch.no_grad():
-        att = tower.cls_attention(clip_normalize(x))
+        att = getattr(tower, "cls_attention")(clip_normalize(x))  # noqa: B009 - a ViT tower's method
     if not isinstance(att, torch.Tensor) or att.dim() != 4 or att.shape[0] != b:
         raise ValueError(f"tower.cls_attention must return (B, L, heads, P), got {describe(att)}")
     p = att.shape[-1]

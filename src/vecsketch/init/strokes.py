@@ -201,7 +201,7 @@ def stroke_probability(
         if bool((sal < 0).any()) or not bool(torch.isfinite(sal).all()):
             raise ValueError("saliency must be finite and >= 0")
     elif callable(getattr(saliency, "cls_attention", None)):
-        sal = clip_saliency(frames, saliency, mask=masks)
+        sal = clip_saliency(frames, saliency, mask=masks)  # type: ignore[arg-type]  # has cls_attention: a ViT tower
     elif callable(saliency):
         maps = []
         for i in range(t):

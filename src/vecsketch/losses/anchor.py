@@ -34,6 +34,10 @@ class AnchorLoss(SketchLoss):
 
     requires = ("points",)
 
+    # buffers (register_buffer): typed here for type checkers, which read Module.__getattr__
+    frames: torch.Tensor
+    anchor: torch.Tensor
+
     def __init__(self, frames: torch.Tensor, anchor: torch.Tensor, *, epsilon: float = 0.5) -> None:
         super().__init__()
         fr = require_tensor("frames", frames)

@@ -95,6 +95,8 @@ class ConsistencyLoss(SketchLoss):
 
     requires = ("points",)
 
+    mapping: Mapping  # held by reference (__dict__), not a submodule
+
     def __init__(
         self, mapping: Mapping, *, reduction: str = "sum", both_directions: bool = True
     ) -> None:
@@ -131,6 +133,9 @@ class WarmupLoss(SketchLoss):
     """
 
     requires = ("points",)
+
+    mapping: Mapping  # held by reference (__dict__), not a submodule
+    target_uv: torch.Tensor  # a buffer
 
     def __init__(
         self,

@@ -195,7 +195,7 @@ class CombinedLoss(SketchLoss):
         for name, loss in losses.items():
             if self.weights[name] != 0.0:
                 req += [r for r in loss.requires if r not in req]
-        self.requires = tuple(req)  # instance attribute shadows the class default
+        self.requires = tuple(req)  # type: ignore[misc]  # an instance attribute shadows the class default
         self.breakdown: dict[str, float] = {}
         self.seconds: dict[str, float] = {}
 

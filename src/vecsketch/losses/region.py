@@ -103,6 +103,10 @@ class ObjectRegionLoss(SketchLoss):
 
     requires = ("points",)
 
+    # buffers (register_buffer): typed here for type checkers, which read Module.__getattr__
+    distance: torch.Tensor
+    s: torch.Tensor
+
     def __init__(
         self,
         masks: torch.Tensor,

@@ -79,7 +79,7 @@ def _tower_tensors(tower: nn.Module) -> list[torch.Tensor]:
     return list(tower.parameters()) + list(tower.buffers())
 
 
-def _check_tower(tower: object) -> nn.Module:
+def _check_tower(tower: object) -> Any:  # duck-typed: forward_features, layer_names
     if not isinstance(tower, nn.Module) or not callable(getattr(tower, "forward_features", None)):
         raise TypeError(
             "tower must be a CLIP image tower (an nn.Module with forward_features(images, layers)"
@@ -91,7 +91,7 @@ def _check_tower(tower: object) -> nn.Module:
 
 
 def _resolve_layer_weights(
-    tower: nn.Module, layer_weights: Mapping[str, float] | Sequence[float] | None
+    tower: Any, layer_weights: Mapping[str, float] | Sequence[float] | None
 ) -> dict[str, float]:
     names = list(tower.layer_names)
     if layer_weights is None:
@@ -169,6 +169,8 @@ class SemanticLoss(SketchLoss):
 
     requires = ("rendered", "targets")
     default_weight = 200.0  # the paper's w_semantic
+
+    tower: Any  # held by reference (__dict__): a CLIP tower or a module like one
 
     def __init__(
         self,

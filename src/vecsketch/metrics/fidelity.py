@@ -373,7 +373,7 @@ def clip_similarity(
     same_device("frames", video, "sketch_frames", sk)
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be an int >= 1, got {batch!r}")
-    r = int(tower.input_resolution)
+    r = int(getattr(tower, "input_resolution"))  # noqa: B009 - checked above; typed as any Module
     out = []
     with torch.no_grad():
         for i in range(0, sk.shape[0], batch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+from typing import Any
 
 import torch
 
@@ -12,7 +13,7 @@ from vecsketch.raster.inputs import prepare_scene, require_canvas_fits
 
 BACKENDS = ("auto", "numba", "torch")
 _log = logging.getLogger("vecsketch")
-_state = {"backend": os.environ.get("VECSKETCH_RASTER_BACKEND", "auto"), "told": False}
+_state: dict[str, Any] = {"backend": os.environ.get("VECSKETCH_RASTER_BACKEND", "auto"), "told": False}
 
 
 def set_backend(name: str) -> str:
@@ -124,7 +125,7 @@ def render_strokes(
         out = scene.background_image().clone()
     else:
         fn = _function(scene.points.device)
-        args = (scene.points, scene.widths, scene.colors, scene.bg_color, scene.bg_image)
+        args: tuple[torch.Tensor | None, ...] = (scene.points, scene.widths, scene.colors, scene.bg_color, scene.bg_image)
         # far-flung float32 points: the tensor path computes in float64 (autograd casts back)
         upcast = fn is RenderStrokesFunction and needs_float64(scene.points)
         if upcast:
