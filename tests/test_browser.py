@@ -447,3 +447,46 @@ def test_viewer_page_drives_every_panel_from_one_clock(tmp_path):
         assert all(_in_frame(v["time"], k, fps) and v["shown"] == k for v in after["videos"])
     finally:
         tools.close()
+
+
+def test_sketch_mp4_plays_in_a_video_element(tmp_path):
+    """export_all's sketch.mp4 (H.264, odd canvas padded to even) in a plain ``<video>``:
+    Chromium decodes it (a frame is presented, no media error) and reads its width and length."""
+    chromium = _chromium()
+    if chromium is None:
+        pytest.skip("no chromium binary on PATH (apt-get install chromium)")
+    from vecsketch.data import synthetic_clip
+    from vecsketch.export.demo import demo_sketch
+    from vecsketch.export.previews import mp4_codec
+
+    clip = synthetic_clip(frames=VT, size=VSIZE, seed=0)
+    video = E.resize(demo_sketch(clip), 45, 63)  # odd both ways: the movie is 64 x 46
+    out = E.export_all(video, tmp_path / "out", formats=["mp4"], progress=False)
+    codec = mp4_codec(out["mp4"])
+    assert codec is not None and codec.startswith("avc1."), codec  # H.264, from the main install
+    page = out["mp4"].parent / "play.html"
+    page.write_text('<!doctype html><video id="v" src="sketch.mp4" muted preload="auto"></video>')
+    tools = _DevTools(chromium, tmp_path, (640, 480))
+    try:
+        supported = tools.js(f"document.createElement('video').canPlayType("
+                             f"'video/mp4; codecs=\"{codec}\"')")  # fmt: skip
+        assert supported in ("probably", "maybe"), f"this Chromium cannot play {codec}"
+        tools.send("Page.navigate", url=page.as_uri())
+        tools.wait_event("Page.loadEventFired")
+        # Resolves once a frame is decoded (readyState >= 2: HAVE_CURRENT_DATA), rejects on a
+        # media error or after 20 s.
+        got = tools.js("""new Promise(function (ok, fail) {
+            var v = document.getElementById('v');
+            function done() { ok({width: v.videoWidth, height: v.videoHeight,
+                                  duration: v.duration, ready: v.readyState}); }
+            if (v.readyState >= 2) { done(); return; }
+            v.addEventListener('loadeddata', done);
+            v.addEventListener('error', function () {
+                fail(new Error('media error ' + (v.error && v.error.code))); });
+            setTimeout(function () { fail(new Error('no frame after 20 s')); }, 20000);
+        })""")
+    finally:
+        tools.close()
+    assert got["ready"] >= 2, got
+    assert (got["width"], got["height"]) == (64, 46), got
+    assert abs(got["duration"] - VT / video.fps) < 0.5 / video.fps, (got, VT / video.fps)

@@ -42,7 +42,11 @@ LUMA_WEIGHTS = (0.2125, 0.7154, 0.0721)
 
 
 def pixel_centres(
-    height: int, width: int, *, dtype: torch.dtype = torch.float32, device=None
+    height: int,
+    width: int,
+    *,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
 ) -> torch.Tensor:
     """Centres of the pixels of an image of ``height`` x ``width`` pixels.
 

@@ -390,7 +390,9 @@ def mask_square(masks: np.ndarray) -> tuple[int, int, int]:
     return top, left, side
 
 
-def crop_pad(image: np.ndarray, top: int, left: int, height: int, width: int, fill) -> np.ndarray:
+def crop_pad(
+    image: np.ndarray, top: int, left: int, height: int, width: int, fill: float | np.ndarray
+) -> np.ndarray:
     """``image[top:top+height, left:left+width]``, padded with ``fill`` outside the image."""
     h, w = image.shape[:2]
     out = np.empty((height, width) + image.shape[2:], dtype=image.dtype)

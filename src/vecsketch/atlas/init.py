@@ -22,10 +22,15 @@ identity.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
 from vecsketch.atlas.coords import Normalizer
 from vecsketch.imaging import luma, pixel_centres
+
+if TYPE_CHECKING:  # annotations only
+    from vecsketch.flow import FlowField
 
 MIN_POINTS = 50
 
@@ -162,7 +167,7 @@ def _refine_chain(frames, masks, maps, g, ref: int, layer: str) -> list[torch.Te
 
 
 def affine_from_flow(
-    flow,
+    flow: FlowField,
     masks: torch.Tensor | None,
     norm: Normalizer,
     *,

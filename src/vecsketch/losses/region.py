@@ -21,6 +21,7 @@ there are none (:func:`region_from_alpha`).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,6 +31,9 @@ from vecsketch.bezier import evaluate
 from vecsketch.flow import sample_bilinear
 from vecsketch.losses.atlas import _check_points, _check_reduction
 from vecsketch.losses.base import LossContext, SketchLoss
+
+if TYPE_CHECKING:  # annotations only: no import of the atlas at run time
+    from vecsketch.atlas import LayeredAtlas
 
 __all__ = ["ObjectRegionLoss", "distance_to_region", "region_from_alpha", "object_region"]
 
@@ -69,7 +73,9 @@ def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tens
     return alpha > threshold
 
 
-def object_region(masks: torch.Tensor | None, atlas=None, num_frames: int | None = None):
+def object_region(
+    masks: torch.Tensor | None, atlas: LayeredAtlas | None = None, num_frames: int | None = None
+) -> torch.Tensor | None:
     """The object's region of a clip: its ``masks`` (T, 1, H, W) bool when it has them, else
     the atlas's alpha > 0.5 in each of ``num_frames`` frames, else None (no region known).
 

@@ -59,7 +59,9 @@ def check_frames(name: str, frames: object, *, min_frames: int = 1) -> torch.Ten
     return x
 
 
-def disc(radius: int, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+def disc(
+    radius: int, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> torch.Tensor:
     """(2r+1, 2r+1) disc structuring element: offsets (dx, dy) with dx^2 + dy^2 <= r^2."""
     r = torch.arange(-radius, radius + 1, dtype=torch.float64)
     d2 = r[:, None] ** 2 + r[None, :] ** 2
