@@ -43,12 +43,12 @@ from vecsketch.checkpoint import (
     save_checkpoint,
 )
 from vecsketch.config import SketchConfig, _require_number
+from vecsketch.contours import object_region
 from vecsketch.distributed import broadcast_tensors, rank_world, resolve_process_group
 from vecsketch.init.initial import InitialStrokes, initial_strokes
 from vecsketch.init.reanchor import Contours, ReanchorPolicy
 from vecsketch.interrupt import InterruptFlag
 from vecsketch.losses.base import SketchLoss
-from vecsketch.losses.region import object_region
 from vecsketch.losses.terms import (
     RESERVED_TERMS,
     check_requires,
@@ -57,6 +57,7 @@ from vecsketch.losses.terms import (
     route_terms,
 )
 from vecsketch.losses.terms import semantic_weight as _semantic_weight
+from vecsketch.motion import clip_motion
 from vecsketch.optimize import SketchStep, StepInfo, run_sketch_phase
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip
@@ -484,32 +485,6 @@ def frozen(atlas):
     for p in atlas.parameters():
         p.requires_grad_(False)
     return atlas.eval()
-
-
-def clip_motion(clip: Clip, method: str = "dis", *, device=None, dtype=None):
-    """The clip's motion: forward-backward checked optical flow between neighbouring frames
-    (``compute_flow``, cached on disk), extended from the masks, on ``device`` in ``dtype``
-    (default: the clip's).
-
-    Returns:
-        a :class:`~vecsketch.metrics.Motion` with (T-1, 2, H, W) flows and (T-1, 1, H, W) masks.
-    """
-    from vecsketch.flow import compute_flow
-    from vecsketch.metrics.motion import motion_from_flow
-
-    device = clip.frames.device if device is None else torch.device(device)
-    dtype = clip.frames.dtype if dtype is None else dtype
-    flow = compute_flow(clip, method=method)
-    masks = clip.masks.cpu() if clip.masks is not None else None
-    m = motion_from_flow(flow, masks)
-    return dataclasses.replace(
-        m,
-        backward=m.backward.to(device, dtype),
-        backward_valid=m.backward_valid.to(device),
-        forward=m.forward.to(device, dtype),
-        forward_valid=m.forward_valid.to(device),
-        masks=None if m.masks is None else m.masks.to(device),
-    )
 
 
 @contextlib.contextmanager
