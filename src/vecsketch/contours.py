@@ -20,6 +20,8 @@ are in pixels. :mod:`vecsketch.losses` re-exports ``distance_to_region`` and
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -27,6 +29,9 @@ import torch.nn.functional as F
 from vecsketch._checks import describe, require_float, require_shape, require_tensor
 from vecsketch._opencv import require_cv2
 from vecsketch.imaging import gaussian_blur, luma
+
+if TYPE_CHECKING:  # annotations only: no import of the atlas at run time
+    from vecsketch.atlas import LayeredAtlas
 
 __all__ = [
     "contour_map",
@@ -154,7 +159,7 @@ def region_from_alpha(alpha: torch.Tensor, threshold: float = 0.5) -> torch.Tens
 
 
 def object_region(
-    masks: torch.Tensor | None, atlas=None, num_frames: int | None = None
+    masks: torch.Tensor | None, atlas: LayeredAtlas | None = None, num_frames: int | None = None
 ) -> torch.Tensor | None:
     """The object's region of a clip: its ``masks`` (T, 1, H, W) bool when it has them, else
     the atlas's alpha > 0.5 in each of ``num_frames`` frames (:func:`region_from_alpha` of

@@ -406,7 +406,7 @@ def mask_square(masks: np.ndarray) -> tuple[int, int, int]:
     (rounded down to whole pixels), so it can extend past the frame; :func:`crop_pad` fills that
     part with white.
     """
-    union = masks.any(axis=0)
+    union = np.asarray(masks.any(axis=0))  # asarray: an array to type checkers too
     if not union.any():
         raise ValueError("crop='mask' needs at least one foreground pixel, but every mask is empty")
     rows = np.flatnonzero(union.any(axis=1))
@@ -419,7 +419,9 @@ def mask_square(masks: np.ndarray) -> tuple[int, int, int]:
     return top, left, side
 
 
-def crop_pad(image: np.ndarray, top: int, left: int, height: int, width: int, fill) -> np.ndarray:
+def crop_pad(
+    image: np.ndarray, top: int, left: int, height: int, width: int, fill: float | np.ndarray
+) -> np.ndarray:
     """``image[top:top+height, left:left+width]``, padded with ``fill`` outside the image."""
     h, w = image.shape[:2]
     out = np.empty((height, width) + image.shape[2:], dtype=image.dtype)
@@ -709,9 +711,9 @@ def load_clip(
                 )
             mask_arrays.append(m)
 
-    union = None
+    union: np.ndarray | None = None
     if crop == "mask" and mask_arrays is not None:
-        union = np.stack(mask_arrays).any(axis=0)
+        union = np.asarray(np.stack(mask_arrays).any(axis=0))
     prep = _Preprocess(crop, size, h, w, union, mask_arrays is not None)
     if mask_arrays is None:
         images = [prep.image(im, None) for im in images]
