@@ -8,13 +8,18 @@
 - fidelity: :func:`chamfer_fidelity` (distance between ink and Canny edges of the object, and
   the edge recall: object edges within 3 px of ink) and
   :func:`clip_similarity` (CLIP embeddings, when weights are available);
-- the "Canny edges per frame" baseline :func:`canny_sketch`;
+- issue 16's measures against a chosen optical flow: :func:`flicker_ratio` (``flow="dis"`` or
+  ``"farneback"``) and the physical limit :func:`flow_floor`; jitter over the strokes drawn in
+  both frames of a pair (:func:`visible_strokes`, the default of :func:`stroke_jitter` with
+  ``widths``); worst-frame edge recall (``FidelityResult.worst_edge_recall``);
+- the "Canny edges per frame" baseline :func:`canny_sketch`, and :func:`edge_sketch` for any
+  detector's per-frame edge maps (HED);
 - :func:`evaluate` (every metric that applies, as floats) and :func:`format_table`.
 
 Definitions, what each rewards and misses: ``docs/metrics.md``.
 """
 
-from vecsketch.metrics.baselines import canny_sketch
+from vecsketch.metrics.baselines import canny_sketch, edge_sketch
 from vecsketch.metrics.fidelity import (
     DEFAULT_CANNY,
     DEFAULT_ON_OBJECT_DILATE,
@@ -40,16 +45,33 @@ from vecsketch.metrics.region import DEFAULT_DILATE, dilate_masks, ink
 from vecsketch.metrics.report import METRICS, default_motion, evaluate, format_table
 from vecsketch.metrics.temporal import (
     DEFAULT_FLICKER_BLUR,
+    DEFAULT_VISIBLE_RATIO,
+    RATIO_BLUR,
+    RATIO_DILATE,
+    FlickerRatioResult,
     FlickerResult,
+    FlowFloorResult,
     JitterResult,
     flicker,
+    flicker_ratio,
+    flow_floor,
     stroke_jitter,
+    visible_strokes,
 )
 
 __all__ = [
     "DEFAULT_CANNY",
     "DEFAULT_DILATE",
     "DEFAULT_FLICKER_BLUR",
+    "DEFAULT_VISIBLE_RATIO",
+    "RATIO_BLUR",
+    "RATIO_DILATE",
+    "FlickerRatioResult",
+    "FlowFloorResult",
+    "edge_sketch",
+    "flicker_ratio",
+    "flow_floor",
+    "visible_strokes",
     "METRICS",
     "DEFAULT_ON_OBJECT_DILATE",
     "FidelityResult",

@@ -125,6 +125,8 @@ class FidelityResult:
     - ``edge_recall``: (T,) float64 fraction of the object's edge pixels within
       ``recall_radius`` pixels of ink (1 where a frame has no edge pixel); higher is better.
     - ``mean_edge_recall``: its mean.
+    - ``worst_edge_recall``: its minimum over frames (issue 16: the worst frame counts as much
+      as the mean).
     """
 
     mean: float
@@ -135,6 +137,7 @@ class FidelityResult:
     mean_edge_to_sketch: float
     edge_recall: torch.Tensor | None = None
     mean_edge_recall: float = float("nan")
+    worst_edge_recall: float = float("nan")
 
 
 def _distance_to(mask: np.ndarray, cap: float) -> np.ndarray:
@@ -233,7 +236,8 @@ def chamfer_fidelity(
         recall_radius: an edge pixel is recalled when ink lies within this many pixels.
 
     Returns:
-        a :class:`FidelityResult` of CPU float64 tensors. 0 when the sketch's ink is exactly the
+        a :class:`FidelityResult` of CPU float64 tensors (with the mean and the worst-frame
+        edge recall). 0 when the sketch's ink is exactly the
         edge set; a sketch shifted by d px from straight edges perpendicular to the shift scores
         d.
     """
@@ -262,6 +266,7 @@ def chamfer_fidelity(
         mean_edge_to_sketch=float(e2s.mean()),
         edge_recall=recall,
         mean_edge_recall=float(recall.mean()),
+        worst_edge_recall=float(recall.min()),
     )
 
 

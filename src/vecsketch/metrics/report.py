@@ -26,7 +26,7 @@ from vecsketch.metrics.fidelity import (
 )
 from vecsketch.metrics.motion import Motion, as_motion, motion_from_affine, motion_from_flow
 from vecsketch.metrics.region import DEFAULT_DILATE
-from vecsketch.metrics.temporal import DEFAULT_FLICKER_BLUR, flicker, stroke_jitter
+from vecsketch.metrics.temporal import DEFAULT_FLICKER_BLUR, flicker, flicker_ratio, stroke_jitter
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip
 
@@ -34,12 +34,16 @@ from vecsketch.video import Clip
 METRICS: dict[str, tuple[str, str, str]] = {
     "flicker": ("flicker", "lower", "mean |ink change| per masked pixel after motion (0..1)"),
     "flicker_rel": ("flicker rel", "lower", "ink change / ink present, in [0, 1]"),
+    "flicker_dis": ("flicker DIS", "lower", "issue 16's flicker against DIS flow (the sketcher's)"),
+    "flicker_farneback": ("flicker FB", "lower", "issue 16's flicker against Farneback flow"),
     "jitter": ("jitter px", "lower", "mean control-point error vs the motion, pixels"),
     "jitter_median": ("jitter med px", "lower", "median control-point error, pixels"),
+    "jitter_visible": ("jitter vis px", "lower", "mean control-point error, visible strokes only"),
     "chamfer": ("chamfer px", "lower", "symmetric chamfer distance to Canny edges, pixels"),
     "chamfer_s2e": ("sketch->edge px", "lower", "ink pixels' distance to edges (precision)"),
     "chamfer_e2s": ("edge->sketch px", "lower", "edge pixels' distance to ink (recall)"),
     "edge_recall": ("edge recall", "higher", "object edge pixels within 3 px of ink"),
+    "edge_recall_worst": ("recall worst", "higher", "edge recall in the worst frame"),
     "on_object": ("on-object", "higher", "ink on the object (mask + 8 px), mean over frames"),
     "on_object_worst": ("on-object worst", "higher", "ink on the object in the worst frame"),
     "clip": ("CLIP cos", "higher", "cosine of CLIP embeddings, sketch vs frame"),
@@ -72,6 +76,8 @@ def evaluate(
     ink_threshold: float = 0.5,
     flicker_blur: float = DEFAULT_FLICKER_BLUR,
     on_object_dilate: int = DEFAULT_ON_OBJECT_DILATE,
+    widths: torch.Tensor | None = None,
+    flows: Sequence[str] = (),
 ) -> dict[str, float]:
     """Every metric that applies, as plain floats keyed as in :data:`METRICS`.
 
@@ -88,17 +94,27 @@ def evaluate(
         dilate, canny, ink_threshold: as in :func:`flicker` / :func:`chamfer_fidelity`.
         flicker_blur: :func:`flicker`'s ``blur``.
         on_object_dilate: :func:`~vecsketch.metrics.on_object`'s ``dilate`` (with masks).
+        widths: (T, N) stroke widths for the ``jitter_visible`` key (a ``SketchVideo``'s own
+            are used unless given).
+        flows: optical flows (``"dis"``, ``"farneback"``) to measure issue 16's
+            :func:`flicker_ratio` against, one ``flicker_<flow>`` key each.
 
     Returns:
-        ``{"flicker", "flicker_rel", ["jitter", "jitter_median"], "chamfer", "chamfer_s2e",
-        "chamfer_e2s", "edge_recall", ["on_object", "on_object_worst"], ["clip"]}`` -> float
-        (jitter with points, on-object with masks, clip with a tower).
+        ``{"flicker", "flicker_rel", ["flicker_dis", "flicker_farneback"], ["jitter",
+        "jitter_median", ["jitter_visible"]], "chamfer", "chamfer_s2e", "chamfer_e2s",
+        "edge_recall", "edge_recall_worst", ["on_object", "on_object_worst"], ["clip"]}`` ->
+        float (per flow asked for; jitter with points, visible-stroke jitter with widths too;
+        on-object with masks, clip with a tower).
     """
     if not isinstance(clip, Clip):
         raise TypeError(f"clip must be a vecsketch.video.Clip, got {describe(clip)}")
+    if isinstance(flows, str) or not all(isinstance(f, str) for f in flows):
+        raise TypeError(f"flows must be a sequence of flow names, got {describe(flows)}")
     if isinstance(sketch_frames, SketchVideo):
         if points is None:
             points = sketch_frames.points.detach()
+            if widths is None:
+                widths = sketch_frames.widths.detach()
         sketch_frames = sketch_frames.render()
     if not isinstance(sketch_frames, torch.Tensor):
         raise TypeError(
@@ -120,16 +136,24 @@ def evaluate(
     fl = flicker(sketch_frames, motion=m, masks=clip.masks, dilate=dilate, blur=flicker_blur)
     out["flicker"] = fl.mean
     out["flicker_rel"] = fl.relative
+    for name in flows:
+        out[f"flicker_{name}"] = flicker_ratio(sketch_frames, clip, flow=name).mean
     if points is not None:
-        jt = stroke_jitter(points, motion=m, masks=clip.masks, dilate=dilate)
+        # "jitter" keeps its meaning (every stroke) so that earlier tables stay comparable.
+        jt = stroke_jitter(points, motion=m, masks=clip.masks, dilate=dilate, visible=False)
         out["jitter"] = jt.mean
         out["jitter_median"] = jt.median
+        if widths is not None:
+            jv = stroke_jitter(points, motion=m, masks=clip.masks, dilate=dilate,
+                               widths=widths.to(points.device), visible=True)  # fmt: skip
+            out["jitter_visible"] = jv.mean
     fd = chamfer_fidelity(sketch_frames, clip, canny=canny, dilate=dilate,
                           ink_threshold=ink_threshold)  # fmt: skip
     out["chamfer"] = fd.mean
     out["chamfer_s2e"] = fd.mean_sketch_to_edge
     out["chamfer_e2s"] = fd.mean_edge_to_sketch
     out["edge_recall"] = fd.mean_edge_recall
+    out["edge_recall_worst"] = fd.worst_edge_recall
     if clip.masks is not None:
         oo = on_object(sketch_frames, clip.masks, dilate=on_object_dilate)
         out["on_object"] = oo.mean
