@@ -18,14 +18,22 @@ Methods, all in the same run and with one fixed budget (the library's defaults,
              the atlas, 200 L_semantic + 3 L_consistency, constant lr 1), same budget
   canny      Canny edges of every frame (inside the dilated mask)
 
-Metrics (vecsketch.metrics, docs/metrics.md): flicker, stroke jitter (against the object's motion:
-ground truth on the synthetic clip, DIS optical flow on DAVIS; "jitter fb" re-measures it against
-Farneback flow, which the method never sees), chamfer distance and edge recall against the
-object's Canny edges, on-object share of the ink (mask grown by 8 px, worst frame).
+Metrics (vecsketch.metrics, docs/metrics.md), as issue 16 defines them: flicker against DIS
+flow (what the sketcher follows) and against Farneback flow (which it never sees)
+(``flicker_ratio``), the clip's flow floor (``flow_floor``: how far the two flows disagree where the
+object has edges) and our Farneback flicker over it, stroke jitter over visible strokes
+(``jitter vis``; ``jitter`` counts every stroke, ``jitter fb`` re-measures it against Farneback),
+chamfer distance, edge recall (mean and worst frame) against the object's Canny edges, on-object
+share of the ink (mask grown by 8 px, worst frame). Rows: ours, frame-wise, paper, Canny, and HED
+(1-px contours, ``vecsketch.edges.hed_contours``; skipped with a note when the module or its
+weights are missing).
 
-Targets (issue 10), per clip: flicker >= 3x lower than frame-wise and <= Canny's; jitter mean and
-median <= 1.5 px; on-object >= 97 % in the worst frame; chamfer <= 1.1 x frame-wise; edge recall
->= 0.9 x frame-wise; the whole run of ours (atlas included) within 20 minutes.
+Targets (issue 16), per clip: 1. flicker <= 0.75x the steadier of the edge baselines (Canny, HED)
+with DIS and with Farneback; 2. our Farneback flicker / the flow floor, reported; 3. visible-stroke
+jitter <= 1.0 px; 4. chamfer <= 1.1x, edge recall >= 0.9x and worst-frame recall >= 0.8x the
+frame-wise baseline's; 5. on-object >= 0.97 in the worst frame; 6. the contact sheet reads as the
+object in every row (by eye: ``--sheets``); 7. ours end to end (atlas included) no slower than
+today's main, measured on the same machine (``--reference-json`` of main's run of this bench).
 
 Step cost (issue 11.1): one optimisation step at the reference setting - 49 frames x 64 strokes
 at 224 x 224, RN101 (random weights: the same cost as the real ones), plain + 4 augmented views,
@@ -55,9 +63,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_raster import PeakRSS  # noqa: E402
 
 CLIPS = ("synthetic", "blackswan", "dog", "horsejump-high", "dance-twirl")
-COLUMNS = ("flicker", "jitter", "jitter_median", "jitter_fb", "chamfer", "edge_recall",
-           "on_object", "on_object_worst", "seconds", "peak_mb")  # fmt: skip
-BUDGET_S = 20 * 60
+COLUMNS = ("flicker_dis", "flicker_farneback", "jitter_visible", "jitter", "jitter_fb", "chamfer",
+           "edge_recall", "edge_recall_worst", "on_object_worst", "seconds", "peak_mb")  # fmt: skip
+FLOWS = ("dis", "farneback")
 
 
 def load(name: str, quick: bool):
@@ -84,22 +92,63 @@ def settings(quick: bool, steps: int | None):
     return cfg
 
 
-def verdict(ours: dict, base: dict, canny: dict, ours_seconds: float) -> dict:
-    """Each target of issue 10: (value, target, met)."""
-    ratio = base["flicker"] / max(ours["flicker"], 1e-12)
-    out = {
-        "flicker >= 3x lower than frame-wise": (ratio, 3.0, ratio >= 3.0),
-        "flicker <= Canny's": (ours["flicker"], canny["flicker"], ours["flicker"] <= canny["flicker"]),
-        "jitter mean <= 1.5 px": (ours["jitter"], 1.5, ours["jitter"] <= 1.5),
-        "jitter median <= 1.5 px": (ours["jitter_median"], 1.5, ours["jitter_median"] <= 1.5),
-        "on-object worst frame >= 97 %": (ours["on_object_worst"], 0.97, ours["on_object_worst"] >= 0.97),
-        "chamfer <= 1.1 x frame-wise": (ours["chamfer"] / base["chamfer"], 1.1,
-                                        ours["chamfer"] <= 1.1 * base["chamfer"]),
-        "edge recall >= 0.9 x frame-wise": (ours["edge_recall"] / base["edge_recall"], 0.9,
-                                            ours["edge_recall"] >= 0.9 * base["edge_recall"]),
-        "ours with its atlas within 20 min": (ours_seconds, BUDGET_S, ours_seconds <= BUDGET_S),
-    }  # fmt: skip
-    return {k: dict(value=float(v), target=float(t), met=bool(m)) for k, (v, t, m) in out.items()}
+def verdict(ours: dict, base: dict, edges: list[dict], floor: float, ours_seconds: float,
+            reference_seconds: float | None = None) -> dict:
+    """Each target of issue 16: {name: {value, target, met}} (met None: reported, not judged)."""
+    out: dict[str, tuple[float, float, bool | None]] = {}
+    for flow, label in (("dis", "DIS"), ("farneback", "Farneback")):
+        key = f"flicker_{flow}"
+        steadier = min(r[key] for r in edges)
+        names = "/".join(r["method"] for r in edges)
+        out[f"1. flicker ({label}) <= 0.75x the steadier of {names}"] = (
+            ours[key] / steadier, 0.75, ours[key] <= 0.75 * steadier)
+    out["2. Farneback flicker / flow floor (reported)"] = (
+        ours["flicker_farneback"] / floor if floor > 0 else math.nan, math.nan, None)
+    out["3. visible-stroke jitter <= 1.0 px"] = (ours["jitter_visible"], 1.0,
+                                                 ours["jitter_visible"] <= 1.0)
+    out["4. chamfer <= 1.1x frame-wise"] = (ours["chamfer"] / base["chamfer"], 1.1,
+                                            ours["chamfer"] <= 1.1 * base["chamfer"])
+    out["4. edge recall >= 0.9x frame-wise"] = (ours["edge_recall"] / base["edge_recall"], 0.9,
+                                                ours["edge_recall"] >= 0.9 * base["edge_recall"])
+    out["4. worst-frame recall >= 0.8x frame-wise's worst"] = (
+        ours["edge_recall_worst"] / base["edge_recall_worst"] if base["edge_recall_worst"] > 0
+        else math.inf, 0.8, ours["edge_recall_worst"] >= 0.8 * base["edge_recall_worst"])
+    out["5. on-object >= 0.97 in the worst frame"] = (ours["on_object_worst"], 0.97,
+                                                      ours["on_object_worst"] >= 0.97)
+    if reference_seconds is None:
+        out["7. ours end to end (s), no slower than main (no --reference-json)"] = (
+            ours_seconds, math.nan, None)
+    else:
+        out["7. ours end to end no slower than main (ratio)"] = (
+            ours_seconds / reference_seconds, 1.0, ours_seconds <= reference_seconds)
+    return {k: dict(value=float(v), target=float(t), met=m) for k, (v, t, m) in out.items()}  # fmt: skip
+
+
+def hed_row(clip, motion) -> dict | None:
+    """The HED baseline row (1-px contours), or None with a note when HED is unavailable."""
+    from vecsketch.metrics import edge_sketch, evaluate
+
+    try:
+        from vecsketch.edges import hed_contours  # lazily: an optional module and its weights
+
+        contours = hed_contours(clip.frames)
+    except (ImportError, FileNotFoundError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"  HED row skipped: {first}", flush=True)
+        return None
+    frames = edge_sketch(contours, masks=clip.masks, dtype=clip.frames.dtype)
+    return {"method": "hed", **evaluate(frames, clip, motion=motion, flows=FLOWS)}
+
+
+def reference_seconds(path: str | None, clip: str) -> float | None:
+    """Main's end-to-end time (atlas + ours) for ``clip`` from its run of this bench."""
+    if not path:
+        return None
+    for r in json.loads(Path(path).read_text()).get("clips", []):
+        if r.get("clip") == clip:
+            ours = next(row for row in r["rows"] if row["method"] == "ours")
+            return float(r["timings"]["atlas_s"]) + float(ours["seconds"])
+    return None
 
 
 def contact_sheet(clip, videos, path: Path) -> None:
@@ -161,6 +210,7 @@ def run_clip(name: str, args) -> dict:
         canny_sketch,
         default_motion,
         evaluate,
+        flow_floor,
         format_table,
         motion_from_flow,
         stroke_jitter,
@@ -170,9 +220,11 @@ def run_clip(name: str, args) -> dict:
     cfg = settings(args.quick, args.steps)
     print(f"\n== {name}: {clip.num_frames} frames {clip.height}x{clip.width}", flush=True)
     motion = default_motion(clip)
+    fields = {f: compute_flow(clip, method=f) for f in FLOWS}  # cached: evaluate reads them again
+    floor = flow_floor(clip, flows=(fields["dis"], fields["farneback"]))
     independent = None
     if clip.foreground_affine is None:  # real clips: re-measure jitter against another flow
-        independent = motion_from_flow(compute_flow(clip, method="farneback"), clip.masks)
+        independent = motion_from_flow(fields["farneback"], clip.masks)
     rows, videos, timings = [], [], {}
     atlas = trained_atlas(name, clip, cfg, args.atlas_cache, args.quick, timings)
     paper = SketchConfig.paper(**{k: getattr(cfg, k) for k in ("num_strokes", "steps", "progress")})
@@ -184,29 +236,42 @@ def run_clip(name: str, args) -> dict:
             t = time.perf_counter()
             video = VideoSketcher(method_cfg).fit(clip, atlas=None if method_cfg.frame_wise else atlas)
             seconds = time.perf_counter() - t
-        row = {"method": method, **evaluate(video, clip, motion=motion), "seconds": seconds,
-               "peak_mb": mem.mb}  # fmt: skip
+        row = {"method": method, **evaluate(video, clip, motion=motion, flows=FLOWS),
+               "seconds": seconds, "peak_mb": mem.mb}  # fmt: skip
         if independent is not None:
             row["jitter_fb"] = stroke_jitter(video.points, motion=independent, masks=clip.masks).mean
         rows.append(row)
         videos.append(video)
         if args.save:
             video.save(Path(args.save) / f"{name}_{method}.npz")
-    canny = {"method": "canny", **evaluate(canny_sketch(clip), clip, motion=motion)}
-    rows.append(canny)
+    edges = [{"method": "canny", **evaluate(canny_sketch(clip), clip, motion=motion, flows=FLOWS)}]
+    hed = hed_row(clip, motion)
+    if hed is not None:
+        edges.append(hed)
+    rows += edges
     print(format_table(rows, columns=[c for c in COLUMNS if any(c in r for r in rows)]))
-    ours_total = timings["atlas_s"] + rows[0]["seconds"]
-    checks = verdict(rows[0], rows[1], canny, ours_total)
+    ours, base = rows[0], rows[1]
+    print(f"  flow floor {floor.mean:.4g}; ours / frame-wise: chamfer "
+          f"{ours['chamfer'] / base['chamfer']:.3g}x, recall "
+          f"{ours['edge_recall'] / base['edge_recall']:.3g}x, worst-frame recall "
+          f"{ours['edge_recall_worst'] / max(base['edge_recall_worst'], 1e-12):.3g}x")  # fmt: skip
+    ours_total = timings["atlas_s"] + ours["seconds"]
+    checks = verdict(ours, base, edges, floor.mean, ours_total,
+                     reference_seconds(args.reference_json, name))  # fmt: skip
     for k, v in checks.items():
-        print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {v['value']:.4g} (target {v['target']:.4g})")
+        mark = "    " if v["met"] is None else ("MET " if v["met"] else "MISS")
+        target = "" if math.isnan(v["target"]) else f" (target {v['target']:.4g})"
+        print(f"  {mark} {k}: {v['value']:.4g}{target}")
     print("  times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
     if args.sheets:
         path = Path(args.sheets) / f"video_{name}.png"
         contact_sheet(clip, videos[:2], path)
-        print(f"  contact sheet: {path}")
+        print(f"  6. read the contact sheet by eye (the object in every row): {path}")
     return dict(clip=name, frames=clip.num_frames, size=[clip.height, clip.width],
                 settings=cfg.to_dict(), rows=rows, timings=timings, targets=checks,
-                all_met=all(v["met"] for v in checks.values()))  # fmt: skip
+                flow_floor=floor.mean, flow_floor_per_pair=floor.per_pair.tolist(),
+                hed=hed is not None,
+                all_met=all(v["met"] is not False for v in checks.values()))  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- step cost
@@ -293,7 +358,9 @@ def main() -> None:
     ap.add_argument("--no-step-cost", action="store_true")
     ap.add_argument("--sheets", help="folder for the contact sheets (input | ours | frame-wise)")
     ap.add_argument("--atlas-cache", help="folder of trained atlases: reused when there (with the "
-                    "time they took to train, which the 20-minute target counts), saved when not")
+                    "time they took to train, which the time target counts), saved when not")
+    ap.add_argument("--reference-json", help="main's --json of this bench on the same machine: "
+                    "target 7 compares our end-to-end time per clip with it")
     ap.add_argument("--save", help="folder to save the sketch videos in")
     ap.add_argument("--json", help="write the results as JSON")
     args = ap.parse_args()
@@ -305,7 +372,7 @@ def main() -> None:
         results["clips"] = [run_clip(name, args) for name in args.clips]
         print("\n== summary")
         for r in results["clips"]:
-            missed = [k for k, v in r["targets"].items() if not v["met"]]
+            missed = [k for k, v in r["targets"].items() if v["met"] is False]
             print(f"  {r['clip']:<15} {'all targets met' if not missed else 'missed: ' + '; '.join(missed)}")
     if not args.no_step_cost:
         print("\n== step cost, 49 frames x 64 strokes at 224x224, RN101, 5 views per frame", flush=True)

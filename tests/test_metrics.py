@@ -418,9 +418,10 @@ def test_evaluate_and_table(clip, perfect):
     video = SketchVideo(pts.float(), widths_for(clip).float(), BLACK.expand(N, 4), SIZE, SIZE)
     ours = evaluate(video, clip)
     canny = evaluate(canny_sketch(clip), clip)
-    assert set(ours) == {"flicker", "flicker_rel", "jitter", "jitter_median", "chamfer",
-                         "chamfer_s2e", "chamfer_e2s", "edge_recall", "on_object",
-                         "on_object_worst"}  # fmt: skip
+    # issue 16 added jitter_visible (a SketchVideo has widths) and edge_recall_worst
+    assert set(ours) == {"flicker", "flicker_rel", "jitter", "jitter_median", "jitter_visible",
+                         "chamfer", "chamfer_s2e", "chamfer_e2s", "edge_recall",
+                         "edge_recall_worst", "on_object", "on_object_worst"}  # fmt: skip
     assert "jitter" not in canny and canny["chamfer"] == 0.0
     assert all(isinstance(v, float) for v in ours.values())
     # float32 control points of ~50 px round to ~4e-6 px
