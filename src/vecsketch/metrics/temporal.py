@@ -170,7 +170,10 @@ def flicker(
         if not isinstance(motion, Clip):
             raise TypeError(f"with flow={flow!r}, motion must be the input vecsketch.video.Clip "
                             f"(its frames give the flow), got {describe(motion)}")  # fmt: skip
-        field = compute_flow(motion, method=flow)
+        dev = motion.frames.device  # OpenCV computes on the host; the flow is ours to move
+        ff = compute_flow(motion, method=flow)
+        field = FlowField(ff.forward.to(dev), ff.backward.to(dev), ff.forward_mask.to(dev),
+                          ff.backward_mask.to(dev))  # fmt: skip
         motion = motion_from_flow(field, motion.masks if masks is None else masks)
     m = as_motion(motion, num_frames=t, height=h, width=w, masks=masks, dtype=frames.dtype,
                   device=frames.device)  # fmt: skip
@@ -377,7 +380,9 @@ def _forward_flow(
                              f"tensor, got {flow!r}")  # fmt: skip
         if clip is None:
             raise ValueError(f"{name}={flow!r} needs the input clip to compute the flow of")
-        f = compute_flow(clip, method=flow).forward
+        frames = clip.frames if isinstance(clip, Clip) else clip
+        # OpenCV computes on the host; the flow is ours to put beside the frames.
+        f = compute_flow(frames, method=flow).forward.to(frames.device)
     elif isinstance(flow, FlowField):
         f = flow.forward
     elif isinstance(flow, torch.Tensor):
