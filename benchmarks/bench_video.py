@@ -22,7 +22,8 @@ Metrics (vecsketch.metrics, docs/metrics.md), as issue 16 defines them: flicker 
 flow (what the sketcher follows) and against Farneback flow (which it never sees)
 (``flicker_ratio``), the clip's flow floor (``flow_floor``: how far the two flows disagree where the
 object has edges) and our Farneback flicker over it, stroke jitter over visible strokes
-(``jitter vis``; ``jitter`` counts every stroke, ``jitter fb`` re-measures it against Farneback),
+(``jitter vis``; ``jitter`` counts every stroke, ``jitter fb`` re-measures the visible-stroke
+jitter against Farneback),
 chamfer distance, edge recall (mean and worst frame) against the object's Canny edges, on-object
 share of the ink (mask grown by 8 px, worst frame). Rows: ours, frame-wise, paper, Canny, and HED
 (1-px contours, ``vecsketch.edges.hed_contours``; skipped with a note when the module or its
@@ -239,7 +240,8 @@ def run_clip(name: str, args) -> dict:
         row = {"method": method, **evaluate(video, clip, motion=motion, flows=FLOWS),
                "seconds": seconds, "peak_mb": mem.mb}  # fmt: skip
         if independent is not None:
-            row["jitter_fb"] = stroke_jitter(video.points, motion=independent, masks=clip.masks).mean
+            row["jitter_fb"] = stroke_jitter(video.points, motion=independent, masks=clip.masks,
+                                             widths=video.widths).mean  # visible strokes
         rows.append(row)
         videos.append(video)
         if args.save:
