@@ -86,6 +86,8 @@ class HED(nn.Module):
     ``dsn1``..``dsn5`` (1x1 convolutions to one channel), ``fuse`` (1x1, 5 -> 1 channel).
     """
 
+    mean_bgr: torch.Tensor  # (1, 3, 1, 1) the Caffe mean, BGR, on the 0-255 scale (a buffer)
+
     def __init__(self) -> None:
         super().__init__()
         cin = 3
@@ -299,7 +301,7 @@ def _check_frames(frames: object) -> torch.Tensor:
     return x
 
 
-def _model_for(frames: torch.Tensor, model: object, path: object) -> HED:
+def _model_for(frames: torch.Tensor, model: object, path: str | os.PathLike | None) -> HED:
     if model is None:
         return load_hed(path, dtype=frames.dtype, device=frames.device)
     if path is not None:
