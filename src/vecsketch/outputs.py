@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path, PurePosixPath
 
 from vecsketch._checks import describe
-from vecsketch.atomic import on_written, write_text_atomic
+from vecsketch.atomic import _process_alive, on_written, write_text_atomic
 
 __all__ = [
     "MANIFEST_NAME",
@@ -608,18 +608,6 @@ def describe_holder(holder: dict) -> str:
     return text
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    except OSError:
-        return False
-    return True
-
-
 def _no_flock(exc: OSError) -> bool:
     """Whether ``exc`` says the file system has no flock (some network file systems)."""
     return exc.errno in {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS, errno.EINVAL}
@@ -718,7 +706,7 @@ class FolderLock:
             return True
         if holder.get("host") not in (None, socket.gethostname()):
             return False  # another machine's run: its pid says nothing here
-        return not _pid_alive(pid)
+        return not _process_alive(pid)
 
     def release(self) -> None:
         """Remove the lock file and release the lock (nothing when not held)."""
