@@ -67,11 +67,14 @@ def test_demo_ends_with_the_one_file_to_open(quiet_demo):
 def test_quiet_prints_no_progress_bar(quiet_demo, tmp_path):
     out, run = quiet_demo
     assert "\r" not in run.stderr and not BAR.search(run.stderr), run.stderr[-2000:]
-    # The same detector finds the bars of a command that shows them ('apply' has no --quiet):
-    # without that, the check above could never fail.
+    # The same detector finds the bars of a command that shows them (apply without --quiet):
+    # without that, the check above could never fail; with --quiet apply shows none either.
     shown = _cli("apply", str(out / "sketch.npz"), "--out", str(tmp_path / "a"))
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert BAR.search(shown.stderr), shown.stderr[-2000:]
+    quiet = _cli("apply", str(out / "sketch.npz"), "--out", str(tmp_path / "b"), "--quiet")
+    assert quiet.returncode == 0, quiet.stderr[-2000:]
+    assert "\r" not in quiet.stderr and not BAR.search(quiet.stderr), quiet.stderr[-2000:]
 
 
 # ------------------------------------------------------------------------------ the MP4

@@ -284,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap_.add_argument("--lottie", metavar="OUT.json",
                      help="also write the sketch (after the applications) as a Lottie animation "
                      "to OUT.json (--out gets sketch.json in any case)")  # fmt: skip
+    ap_.add_argument("--quiet", action="store_true", help="no progress bars")
     return ap
 
 
@@ -867,9 +868,9 @@ def cmd_apply(args) -> int:
         if args.force:
             _remove_run_outputs(out, keep_checkpoints=False, inputs=_inputs(args).values())
         if long:
-            paths = _export_streamed(video, out, clip, background, False, DEFAULT_CHUNK_FRAMES)
+            paths = _export_streamed(video, out, clip, background, args.quiet, DEFAULT_CHUNK_FRAMES)
         else:
-            paths = _export(video, out, clip, background, False)
+            paths = _export(video, out, clip, background, args.quiet)
         if args.lottie:
             from vecsketch.export import export_lottie
 
