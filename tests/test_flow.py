@@ -211,3 +211,16 @@ def test_missing_opencv_message(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(ImportError, match="pip install opencv-python-headless"):
         compute_flow(torch.zeros(2, 3, 8, 8), cache=False)
+
+
+def test_the_flow_shows_a_bar_when_asked_and_computes_the_same(capsys):
+    import numpy as np
+
+    from vecsketch.flow import compute_pair_flows
+
+    gray = (np.random.default_rng(0).random((3, 16, 16)) * 255).astype(np.uint8)
+    quiet = compute_pair_flows(gray, "dis")
+    assert "optical flow" not in capsys.readouterr().err
+    shown = compute_pair_flows(gray, "dis", progress=True)
+    assert "optical flow (dis)" in capsys.readouterr().err
+    assert all(np.array_equal(a, b) for a, b in zip(quiet, shown, strict=True))

@@ -85,15 +85,25 @@ def _pair_flow(a: np.ndarray, b: np.ndarray, method: str) -> np.ndarray:
     return cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 4, 15, 5, 5, 1.1, 0)
 
 
-def compute_pair_flows(gray: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+def compute_pair_flows(
+    gray: np.ndarray, method: str, *, progress: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Raw flows for consecutive grey frames (T, H, W) uint8: forward, backward (T-1, H, W, 2).
 
-    ``method`` is one of :data:`METHODS`; anything else is a ``ValueError``."""
+    ``method`` is one of :data:`METHODS`; anything else is a ``ValueError``. ``progress``: a
+    tqdm bar over the frame pairs."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    fwd = np.stack([_pair_flow(gray[t], gray[t + 1], method) for t in range(len(gray) - 1)])
-    bwd = np.stack([_pair_flow(gray[t + 1], gray[t], method) for t in range(len(gray) - 1)])
-    return fwd.astype(np.float32), bwd.astype(np.float32)
+    pairs = range(len(gray) - 1)
+    if progress:
+        from tqdm.auto import tqdm
+
+        pairs = tqdm(pairs, desc=f"optical flow ({method})", unit="pair", leave=False)
+    fwd, bwd = [], []
+    for t in pairs:
+        fwd.append(_pair_flow(gray[t], gray[t + 1], method))
+        bwd.append(_pair_flow(gray[t + 1], gray[t], method))
+    return np.stack(fwd).astype(np.float32), np.stack(bwd).astype(np.float32)
 
 
 def sample_bilinear(field: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -188,6 +198,7 @@ def compute_flow(
     threshold: float = 1.0,
     cache: bool = True,
     cache_dir: str | os.PathLike | None = None,
+    progress: bool = False,
 ) -> FlowField:
     """Forward and backward flow between consecutive frames, with consistency masks.
 
@@ -197,6 +208,7 @@ def compute_flow(
         threshold: forward-backward round-trip tolerance in pixels (see :func:`consistency_mask`).
         cache: read/write the on-disk cache.
         cache_dir: cache folder; default :func:`default_cache_dir`.
+        progress: a progress bar over the frame pairs (when the flow is not cached).
 
     Returns:
         a :class:`FlowField` of float32 CPU tensors (forward/backward (T-1, 2, H, W), masks
@@ -218,7 +230,7 @@ def compute_flow(
         cached = _read_cache(path, gray.shape)
         if cached is not None:
             return cached
-    fwd_np, bwd_np = compute_pair_flows(gray, method)
+    fwd_np, bwd_np = compute_pair_flows(gray, method, progress=progress)
     fwd = torch.from_numpy(fwd_np).permute(0, 3, 1, 2).contiguous()
     bwd = torch.from_numpy(bwd_np).permute(0, 3, 1, 2).contiguous()
     fm = consistency_mask(fwd, bwd, threshold)

@@ -472,10 +472,13 @@ def as_motion(
     return m
 
 
-def clip_motion(clip: Clip, method: str = "dis", *, device=None, dtype=None) -> Motion:
+def clip_motion(
+    clip: Clip, method: str = "dis", *, device=None, dtype=None, progress: bool = False
+) -> Motion:
     """The motion of a clip: forward-backward checked optical flow between neighbouring frames
     (:func:`~vecsketch.flow.compute_flow`, cached on disk), extended from the masks
-    (:func:`motion_from_flow`), on ``device`` in ``dtype`` (default: the clip's).
+    (:func:`motion_from_flow`), on ``device`` in ``dtype`` (default: the clip's); ``progress``
+    shows a bar while the flow is computed.
 
     Returns:
         a :class:`Motion` with (T-1, 2, H, W) flows in pixels and (T-1, 1, H, W) bool validity.
@@ -490,6 +493,6 @@ def clip_motion(clip: Clip, method: str = "dis", *, device=None, dtype=None) -> 
     """
     device = clip.frames.device if device is None else torch.device(device)
     dtype = clip.frames.dtype if dtype is None else dtype
-    flow = compute_flow(clip, method=method)
+    flow = compute_flow(clip, method=method, progress=progress)
     masks = clip.masks.cpu() if clip.masks is not None else None
     return motion_from_flow(flow, masks).to(device, dtype)

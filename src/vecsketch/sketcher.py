@@ -219,7 +219,8 @@ class VideoSketcher:
     def motion_of(self, clip: Clip):
         """The clip's motion on the config's device and dtype (:func:`clip_motion`)."""
         c = self.config
-        return clip_motion(clip, c.flow_method, device=c.device, dtype=getattr(torch, c.dtype))
+        return clip_motion(clip, c.flow_method, device=c.device, dtype=getattr(torch, c.dtype),
+                           progress=c.progress and self.rank == 0)  # fmt: skip
 
     # ------------------------------------------------------------------ the recipe
 

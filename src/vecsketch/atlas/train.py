@@ -445,7 +445,7 @@ def fit_atlas(
             return cached
 
     if flow is None and len(clip) > 1 and (cfg.flow_weight > 0 or cfg.alpha_flow_weight > 0):
-        flow = _flow_from_main(clip, cfg, group, rank, dev)
+        flow = _flow_from_main(clip, cfg, group, rank, dev, progress and rank == 0)
 
     with torch.random.fork_rng(
         devices=[]
@@ -641,15 +641,18 @@ def _read_checkpoint(path: Path, fingerprint: str, cfg: AtlasConfig, world: int)
     return state
 
 
-def _flow_from_main(clip: Clip, cfg: AtlasConfig, group: Any, rank: int, device) -> FlowField:
+def _flow_from_main(clip: Clip, cfg: AtlasConfig, group: Any, rank: int, device,
+                    progress: bool = False) -> FlowField:  # fmt: skip
     """The clip's optical flow; distributed, computed (and cached) on rank 0 alone, and sent to
     the others, so that every process trains on the same flow and one writes the cache."""
     if group is None:
-        return compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
+        return compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold,
+                            progress=progress)
     error, flow = None, None
     if rank == 0:
         try:
-            flow = compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold)
+            flow = compute_flow(clip, method=cfg.flow_method, threshold=cfg.flow_threshold,
+                                progress=progress)
         except Exception as exc:
             error = exc
     raise_on_every_rank(error, group, device, "computing the optical flow")
