@@ -238,8 +238,10 @@ def test_resume_refuses_another_number_of_processes(runs):
 def test_a_failing_callback_fails_every_rank(runs):
     out, _ = runs
     assert _load(out, "callback_failed", 1) == "ArithmeticError: callback failed"
+    # the other rank ends with that error, quoted (a PeerError is a RuntimeError)
     assert _load(out, "callback_failed", 0) == (
-        "RuntimeError: the callback failed on another process at step 3"
+        "PeerError: the callback after atlas step 3 failed on rank 1: "
+        "ArithmeticError: callback failed"
     )
 
 

@@ -453,6 +453,7 @@ def _rank_prepares(rank: int, port: int, out: str, holder_pid: int | None, resul
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two gloo processes, about 45 s each
 @pytest.mark.parametrize("busy", [False, True])
 def test_under_torchrun_rank_0_alone_takes_the_lock_and_every_rank_learns_the_answer(tmp_path,
                                                                                      busy):  # fmt: skip

@@ -56,6 +56,7 @@ def quiet_demo(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     return out, run
 
 
+@pytest.mark.slow  # the demo runs once for these (about a minute); .ci/run's wheel step checks its H.264 too
 def test_demo_ends_with_the_one_file_to_open(quiet_demo):
     out, run = quiet_demo
     lines = run.stdout.strip().splitlines()
@@ -64,6 +65,7 @@ def test_demo_ends_with_the_one_file_to_open(quiet_demo):
     assert lines[-2].startswith("done in ") and lines[-2].endswith(f"the results are in {out}")
 
 
+@pytest.mark.slow  # the demo runs once for these (about a minute); .ci/run's wheel step checks its H.264 too
 def test_quiet_prints_no_progress_bar(quiet_demo, tmp_path):
     out, run = quiet_demo
     assert "\r" not in run.stderr and not BAR.search(run.stderr), run.stderr[-2000:]
@@ -122,6 +124,7 @@ def _assert_plays_everywhere(path: Path, frames: int, width: int, height: int, f
     assert boxes.index(b"moov") < boxes.index(b"mdat"), boxes  # +faststart
 
 
+@pytest.mark.slow  # the demo runs once for these (about a minute); .ci/run's wheel step checks its H.264 too
 def test_demo_mp4_is_h264_that_plays_everywhere(quiet_demo):
     from vecsketch import SketchVideo
 
@@ -133,6 +136,7 @@ def test_demo_mp4_is_h264_that_plays_everywhere(quiet_demo):
                                  video.fps)  # fmt: skip
 
 
+@pytest.mark.slow  # the demo runs once for these (about a minute); .ci/run's wheel step checks its H.264 too
 def test_odd_sized_sketch_mp4_is_padded_to_even(quiet_demo, tmp_path):
     from vecsketch import SketchVideo
 

@@ -581,7 +581,12 @@ def fit_atlas(
         def user_callback(i: int, logs) -> None:
             callback(i + 1, logs, atlas)
 
-    reason = runner.run(one_step, callback=user_callback)
+    try:
+        reason = runner.run(one_step, callback=user_callback)
+    finally:
+        # saver refers back to the runner (a reference cycle): break it, or the process group
+        # the runner holds outlives destroy_process_group until a garbage collection
+        runner.save = None
     elapsed = runner.elapsed
     save(reason)
     atlas.info = _info(cfg, step, elapsed, reason, history, fingerprint)

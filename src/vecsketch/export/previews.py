@@ -230,7 +230,7 @@ class _CvSink:
         h, w = size
         with _quiet_native_stderr():
             self.writer = cv2.VideoWriter(
-                str(tmp), cv2.VideoWriter.fourcc(*fourcc), float(fps), (w, h)
+                str(tmp), cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h)  # type: ignore[attr-defined]
             )
         if not self.writer.isOpened():
             raise ValueError(
