@@ -212,6 +212,19 @@ def _list_images(folder: Path, what: str) -> list[Path]:
     return files
 
 
+def _checked_source(source, max_frames, fps):
+    """The source path, ``max_frames`` and ``fps`` checked as every reader checks them, before
+    anything is opened (a missing source is a ``FileNotFoundError`` naming it)."""
+    src = _require_source(source)
+    if max_frames is not None:
+        max_frames = require_positive_int("max_frames", max_frames)
+    if fps is not None:
+        fps = _require_fps("fps", fps)
+    if not src.exists():
+        raise FileNotFoundError(f"clip source not found: {src}")
+    return src, max_frames, fps
+
+
 def _require_source(source: object) -> Path:
     if isinstance(source, bool) or not isinstance(source, (str, os.PathLike)):
         raise TypeError(
@@ -561,13 +574,7 @@ def probe_clip(
     Arguments as :func:`load_clip`'s (masks are not needed: a crop around them is square).
     Raises as :func:`load_clip` for a missing or unreadable source.
     """
-    src = _require_source(source)
-    if max_frames is not None:
-        max_frames = require_positive_int("max_frames", max_frames)
-    if fps is not None:
-        fps = _require_fps("fps", fps)
-    if not src.exists():
-        raise FileNotFoundError(f"clip source not found: {src}")
+    src, max_frames, fps = _checked_source(source, max_frames, fps)
     if src.is_dir():
         files = _list_images(src, "frames")
         with _open_image(files[0], "image") as im:
@@ -665,13 +672,7 @@ def load_clip(
         ValueError: no frames, unreadable file, frames of different sizes, mask count or size not
             matching the frames, ``crop="mask"`` without masks (each message names the file).
     """
-    src = _require_source(source)
-    if max_frames is not None:
-        max_frames = require_positive_int("max_frames", max_frames)
-    if fps is not None:
-        fps = _require_fps("fps", fps)
-    if not src.exists():
-        raise FileNotFoundError(f"clip source not found: {src}")
+    src, max_frames, fps = _checked_source(source, max_frames, fps)
     info = probe_clip(src, max_frames=max_frames, size=size, crop=crop)
     _require_memory(max(info.num_frames, 1), info.height, info.width, "size or max_frames")
 
