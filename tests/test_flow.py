@@ -102,9 +102,9 @@ def test_cache_hit_does_not_recompute(tmp_path, monkeypatch):
     calls = []
     real = flow_mod.compute_pair_flows
 
-    def counting(gray, method):
+    def counting(gray, method, **kw):
         calls.append(method)
-        return real(gray, method)
+        return real(gray, method, **kw)
 
     monkeypatch.setattr(flow_mod, "compute_pair_flows", counting)
     a = compute_flow(frames, cache_dir=tmp_path)
@@ -167,7 +167,7 @@ def test_corrupted_cache_is_recomputed_and_overwritten(tmp_path, monkeypatch, co
     assert path.read_bytes() != raw
     calls = []
     real = flow_mod.compute_pair_flows
-    monkeypatch.setattr(flow_mod, "compute_pair_flows", lambda g, m: calls.append(m) or real(g, m))
+    monkeypatch.setattr(flow_mod, "compute_pair_flows", lambda g, m, **kw: calls.append(m) or real(g, m, **kw))
     f = compute_flow(frames, cache_dir=tmp_path)
     assert calls == ["dis"]  # recomputed, not read
     for got, want in zip(
