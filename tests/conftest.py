@@ -30,6 +30,16 @@ def _seed():
     yield
 
 
+@pytest.fixture
+def isolated_user(tmp_path, monkeypatch):
+    """A fresh HOME (no ~/.cache/clip weights), no CLIP weights or debug flag from the
+    environment, and a private flow cache: a CLI run as a new user would see it."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("VECSKETCH_CLIP_WEIGHTS", raising=False)
+    monkeypatch.delenv("VECSKETCH_DEBUG", raising=False)
+    monkeypatch.setenv("VECSKETCH_CACHE", str(tmp_path / "cache"))
+
+
 def pytest_report_header(config):
     return f"torch {torch.__version__}, threads {torch.get_num_threads()}, " + (
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"

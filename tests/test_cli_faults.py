@@ -30,12 +30,7 @@ TINY = ["--size", "24", "--strokes", "3", "--steps", "4", "--warmup-steps", "2",
 T = 4
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("VECSKETCH_CLIP_WEIGHTS", raising=False)
-    monkeypatch.delenv("VECSKETCH_DEBUG", raising=False)
-    monkeypatch.setenv("VECSKETCH_CACHE", str(tmp_path / "cache"))
+pytestmark = pytest.mark.usefixtures("isolated_user")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

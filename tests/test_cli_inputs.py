@@ -33,13 +33,7 @@ TINY = ["--size", "24", "--strokes", "3", "--steps", "4", "--warmup-steps", "2",
 TINY_RESNET = dict(layers=(1, 1, 1, 1), output_dim=16, heads=4, input_resolution=32, width=8)
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    """No CLIP weights from the environment or ~/.cache/clip; a private flow cache."""
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("VECSKETCH_CLIP_WEIGHTS", raising=False)
-    monkeypatch.delenv("VECSKETCH_DEBUG", raising=False)
-    monkeypatch.setenv("VECSKETCH_CACHE", str(tmp_path / "cache"))
+pytestmark = pytest.mark.usefixtures("isolated_user")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -16,11 +16,7 @@ TINY = ["--size", "24", "--strokes", "3", "--steps", "4", "--atlas-steps", "5",
         "--frames-per-step", "2", "--checkpoint-every", "1", "--quiet"]  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("VECSKETCH_CLIP_WEIGHTS", raising=False)
-    monkeypatch.setenv("VECSKETCH_CACHE", str(tmp_path / "cache"))
+pytestmark = pytest.mark.usefixtures("isolated_user")  # tests/conftest.py
 
 
 def _frames(root: Path, seed: int) -> tuple[Path, Path]:

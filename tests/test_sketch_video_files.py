@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import numpy as np
@@ -166,3 +167,16 @@ def test_missing_file_and_wrong_suffix(tmp_path):
     (tmp_path / "v.txt").write_text("x")
     with pytest.raises(ValueError, match="must end in .npz or .json"):
         SketchVideo.load(tmp_path / "v.txt")
+
+
+@pytest.mark.parametrize("fps", [math.inf, -math.inf, math.nan, 0.0, -1, True, "24"])
+def test_sketch_video_refuses_a_frame_rate_that_is_not_finite_and_positive(fps):
+    points = torch.zeros(2, 1, 4, 2)
+    with pytest.raises(ValueError, match="fps must be a finite number > 0"):
+        SketchVideo(points, torch.ones(2, 1), torch.zeros(1, 4), 8, 8, fps)
+
+
+def test_sketch_video_takes_numpy_frame_rates():
+    video = SketchVideo(torch.zeros(2, 1, 4, 2), torch.ones(2, 1), torch.zeros(1, 4), 8, 8,
+                        np.float32(12.5))
+    assert video.fps == 12.5 and type(video.fps) is float

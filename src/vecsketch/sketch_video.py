@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import zipfile
 import zlib
@@ -83,9 +84,11 @@ class SketchVideo:
             raise ValueError(f"colors must have shape ({N}, 4), got {tuple(self.colors.shape)}")
         self.height = require_positive_int("height", self.height)
         self.width = require_positive_int("width", self.width)
-        if not (float(self.fps) > 0):
-            raise ValueError(f"fps must be > 0, got {self.fps}")
-        self.fps = float(self.fps)
+        fps = self.fps
+        if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not (
+                math.isfinite(fps) and fps > 0):  # inf would pass "> 0" and break every timing
+            raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
+        self.fps = float(fps)
 
     # ---------------------------------------------------------------- basics
 
