@@ -64,6 +64,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_raster import PeakRSS  # noqa: E402
 
 CLIPS = ("synthetic", "blackswan", "dog", "horsejump-high", "dance-twirl")
+#: Clips made from a shared clip, for motions the shared data lacks (not run by default): the
+#: object recedes from the camera, shrinking to the given scale by the last frame.
+RECEDING = {"dog-receding": ("dog", 0.35), "horsejump-receding": ("horsejump-high", 0.35)}
 COLUMNS = ("flicker_dis", "flicker_farneback", "jitter_visible", "jitter", "jitter_fb", "chamfer",
            "edge_recall", "edge_recall_worst", "on_object_worst", "seconds", "peak_mb")  # fmt: skip
 FLOWS = ("dis", "farneback")
@@ -75,11 +78,42 @@ def load(name: str, quick: bool):
 
     if name == "synthetic":
         return synthetic_clip(frames=12 if quick else 24, size=96 if quick else 128)
+    if name in RECEDING:
+        source, scale = RECEDING[name]
+        return receding(load(source, quick), scale)
     if name not in CLIPS:
-        raise SystemExit(f"unknown clip {name!r}; choose from {CLIPS}")
+        raise SystemExit(f"unknown clip {name!r}; choose from {CLIPS + tuple(RECEDING)}")
     root = shared_data_path(name)
     return load_clip(root / "frames", masks=root / "masks", crop="mask", size=224,
                      max_frames=16 if quick else 50)  # fmt: skip
+
+
+def receding(clip, final_scale: float):
+    """The clip as if its object ran away from the camera: frame t zoomed out about the centre of
+    the object's masks by s_t = 1 - (1 - final_scale) t / (T - 1), white where nothing was filmed.
+
+    DAVIS has no clip of an object receding, where strokes tracked along the flow shrink with the
+    object until they are dots; this makes one from a real clip (its motion stays, plus the zoom).
+    """
+    import torch.nn.functional as F
+
+    from vecsketch.video import Clip
+
+    t_count, _, h, w = clip.frames.shape
+    ys, xs = torch.nonzero(clip.masks.any(0)[0], as_tuple=True)
+    cy, cx = ys.double().mean(), xs.double().mean()
+    scale = 1 - (1 - final_scale) * torch.arange(t_count, dtype=torch.float64) / max(t_count - 1, 1)
+    # affine_grid works in [-1, 1] (align_corners=False: pixel centres at (2i + 1) / n - 1);
+    # the output pixel x samples the input at c + (x - c) / s.
+    c = torch.stack([(2 * cx + 1) / w - 1, (2 * cy + 1) / h - 1])
+    theta = torch.zeros(t_count, 2, 3, dtype=torch.float64)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1 / scale
+    theta[:, :, 2] = c * (1 - 1 / scale)[:, None]
+    grid = F.affine_grid(theta, [t_count, 1, h, w], align_corners=False).to(clip.frames.dtype)
+    ink = F.grid_sample(1 - clip.frames, grid, mode="bilinear", align_corners=False)
+    masks = F.grid_sample(clip.masks.to(clip.frames.dtype), grid, align_corners=False) > 0.5
+    return Clip(frames=(1 - ink).clamp(0, 1), masks=masks, fps=clip.fps,
+                source=f"receding({clip.source}, {final_scale})")
 
 
 def settings(quick: bool, steps: int | None):
