@@ -763,7 +763,7 @@ def _run(sketcher, clip, out: Path, args, t0: float, atlas=None, reader=None) ->
         paths = {}
         if reader is None and video.atlas is not None:
             paths["atlas"] = video.atlas.save(out / "atlas.pt")
-            video.atlas.export(out / "atlas", clip)
+            video.atlas.export(out / "atlas", clip, progress=not args.quiet)
             paths["atlas outputs"] = out / "atlas"
         video, background = _apply(video, args, stream=reader is not None)
         if reader is None:

@@ -83,51 +83,76 @@ def export_atlas(
     atlas_resolution: int = 512,
     fps: float | None = None,
     videos: bool = True,
+    progress: bool = False,
 ) -> dict[str, Path]:
     """Write reconstruction/alpha videos, atlas textures, a few frames and PSNR (see module doc).
 
+    ``progress`` shows a tqdm bar (stderr) with an ETA; its steps are frames' worth of work (each
+    pass over the T frames counts T, each file one), so that the ETA follows the slow passes.
+
     Returns a dict name -> path of everything written.
     """
+    from tqdm.auto import tqdm
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     if clip is not None:
         atlas._check_clip(clip)
-    rec, alp = [], []
-    for t in range(atlas.num_frames):
-        r = atlas.render(t)
-        rec.append(r["rgb"].cpu())
-        alp.append(r["alpha"].cpu())
-    rec_t, alp_t = torch.stack(rec), torch.stack(alp)
-    rate = fps if fps is not None else (clip.fps if clip is not None else 24.0)
-    if videos:
-        # The sketch's own MP4 writer: H.264 (browsers play it) with the ``video`` extra.
-        from vecsketch.export.previews import write_mp4
-
-        written["reconstruction.mp4"] = write_mp4(rec_t, out / "reconstruction.mp4", fps=rate)
-        written["alpha.mp4"] = write_mp4(alp_t.expand(-1, 3, -1, -1), out / "alpha.mp4", fps=rate)
-        if clip is not None:
-            both = torch.cat((clip.frames.detach().cpu().to(rec_t.dtype), rec_t), dim=3)
-            written["comparison.mp4"] = write_mp4(both, out / "comparison.mp4", fps=rate)
+    T = atlas.num_frames
     if frames is None:
-        frames = sorted({0, atlas.num_frames // 2, atlas.num_frames - 1})
-    for t in frames:
-        written[f"frame_{t:04d}_reconstruction.png"] = write_image(
-            out / f"frame_{t:04d}_reconstruction.png", rec_t[t]
-        )
-        written[f"frame_{t:04d}_alpha.png"] = write_image(
-            out / f"frame_{t:04d}_alpha.png", alp_t[t]
-        )
-    fg = atlas_texture(atlas, "foreground", atlas_resolution).cpu()
-    bg = atlas_texture(atlas, "background", atlas_resolution).cpu()
-    written["atlas_foreground.png"] = write_image(out / "atlas_foreground.png", fg)
-    written["atlas_background.png"] = write_image(out / "atlas_background.png", bg)
-    cov = atlas_coverage(atlas, atlas_resolution).cpu()
-    used = torch.where(cov, fg, _checker(atlas_resolution, fg.dtype, fg.device))
-    written["atlas_foreground_used.png"] = write_image(out / "atlas_foreground_used.png", used)
-    if clip is not None:
-        report = {"psnr": [float(v) for v in atlas.psnr(clip)]}
-        if clip.masks is not None:
-            report["mask_iou"] = [float(v) for v in atlas.mask_iou(clip)]
-        written["psnr.json"] = write_text_atomic(out / "psnr.json", json.dumps(report, indent=1))
+        frames = sorted({0, T // 2, T - 1})
+    # Passes over every frame: the renders, the coverage, and with the clip PSNR (and mask IoU).
+    passes = 2 + (0 if clip is None else 1 + (clip.masks is not None))
+    files = (3 if videos and clip is not None else 2 if videos else 0) + 2 * len(frames) + 3
+    files += clip is not None
+    with tqdm(total=passes * T + files, desc="atlas export", unit="step",
+              disable=not progress) as bar:  # fmt: skip
+        bar.set_postfix_str("frames")
+        rec, alp = [], []
+        for t in range(T):
+            r = atlas.render(t)
+            rec.append(r["rgb"].cpu())
+            alp.append(r["alpha"].cpu())
+            bar.update()
+        rec_t, alp_t = torch.stack(rec), torch.stack(alp)
+        rate = fps if fps is not None else (clip.fps if clip is not None else 24.0)
+
+        def wrote(name: str, path: Path, steps: int = 1) -> None:
+            written[name] = path
+            bar.set_postfix_str(name)
+            bar.update(steps)
+
+        if videos:
+            # The sketch's own MP4 writer: H.264 (browsers play it) with the ``video`` extra.
+            from vecsketch.export.previews import write_mp4
+
+            wrote("reconstruction.mp4", write_mp4(rec_t, out / "reconstruction.mp4", fps=rate))
+            alpha3 = alp_t.expand(-1, 3, -1, -1)
+            wrote("alpha.mp4", write_mp4(alpha3, out / "alpha.mp4", fps=rate))
+            if clip is not None:
+                both = torch.cat((clip.frames.detach().cpu().to(rec_t.dtype), rec_t), dim=3)
+                wrote("comparison.mp4", write_mp4(both, out / "comparison.mp4", fps=rate))
+        for t in frames:
+            name = f"frame_{t:04d}_reconstruction.png"
+            wrote(name, write_image(out / name, rec_t[t]))
+            name = f"frame_{t:04d}_alpha.png"
+            wrote(name, write_image(out / name, alp_t[t]))
+        fg = atlas_texture(atlas, "foreground", atlas_resolution).cpu()
+        wrote("atlas_foreground.png", write_image(out / "atlas_foreground.png", fg))
+        bg = atlas_texture(atlas, "background", atlas_resolution).cpu()
+        wrote("atlas_background.png", write_image(out / "atlas_background.png", bg))
+        cov = atlas_coverage(atlas, atlas_resolution).cpu()
+        bar.update(T)
+        used = torch.where(cov, fg, _checker(atlas_resolution, fg.dtype, fg.device))
+        wrote("atlas_foreground_used.png", write_image(out / "atlas_foreground_used.png", used))
+        if clip is not None:
+            bar.set_postfix_str("psnr")
+            report = {"psnr": [float(v) for v in atlas.psnr(clip)]}
+            bar.update(T)
+            if clip.masks is not None:
+                report["mask_iou"] = [float(v) for v in atlas.mask_iou(clip)]
+                bar.update(T)
+            text = json.dumps(report, indent=1)
+            wrote("psnr.json", write_text_atomic(out / "psnr.json", text))
     return written

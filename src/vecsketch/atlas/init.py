@@ -131,15 +131,22 @@ def _max_shift(a: torch.Tensor, b: torch.Tensor, pts: torch.Tensor) -> float:
     return float(((ph @ a.t()) - (ph @ b.t()))[:, :2].norm(dim=1).max())
 
 
-def _refine_chain(frames, masks, maps, g, ref: int, layer: str) -> list[torch.Tensor]:
+def _refine_chain(
+    frames, masks, maps, g, ref: int, layer: str, progress: bool = False
+) -> list[torch.Tensor]:
     """Step 3 of the module doc: register every frame directly to the reference frame."""
+    from tqdm.auto import tqdm
+
     t_count, _, h, w = frames.shape
     corners = torch.tensor([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]], dtype=torch.float64)
     out = list(g)
     order = [(t, t + 1) for t in range(ref - 1, -1, -1)] + [
         (t, t - 1) for t in range(ref + 1, t_count)
     ]
-    for t, nb in order:
+    # One registration per frame: the slow part of the initialisation (seconds on 50 frames).
+    bar = tqdm(order, desc=f"atlas init ({layer})", unit="frame", leave=False,
+               disable=not progress)  # fmt: skip
+    for t, nb in bar:
         # start from the (refined) neighbour composed with the flow's pair map
         init = out[nb] @ (maps[t] if nb == t + 1 else torch.linalg.inv(maps[nb]))
         if masks is not None:
@@ -170,6 +177,7 @@ def affine_from_flow(
     layer: str,
     reference: int | None = None,
     frames: torch.Tensor | None = None,
+    progress: bool = False,
 ) -> torch.Tensor | None:
     """Per-frame affine (T, 2, 3) float64 for the ``"foreground"`` or ``"background"`` mapping.
 
@@ -182,6 +190,7 @@ def affine_from_flow(
         reference: the frame that keeps the identity (default: the middle frame).
         frames: (T, 3, H, W) frames in [0, 1]: when given, each frame is also registered
             directly to the reference frame (step 3 of the module doc).
+        progress: show a tqdm bar (stderr) over those registrations.
 
     Returns:
         (T, 2, 3) in normalised coordinates (what ``AtlasMapping.affine`` holds), or None.
@@ -206,7 +215,7 @@ def affine_from_flow(
         maps.append(fit_affine(src, dst))
     g = chain_to_reference(maps, ref)
     if frames is not None and t_count > 1:
-        g = _refine_chain(frames, masks, maps, g, ref, layer)
+        g = _refine_chain(frames, masks, maps, g, ref, layer, progress)
     # n: pixels -> normalised, as a 3x3 matrix; affine_t = s * n G_t n^-1.
     L = norm.long_side
     n_mat = torch.tensor(

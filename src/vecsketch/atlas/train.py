@@ -487,7 +487,8 @@ def fit_atlas(
         atlas.train()
         trainer.pretrain()
         if cfg.affine_init == "flow" and flow is not None:
-            _init_affine_from_flow(atlas, flow, clip.masks, clip.frames)
+            _init_affine_from_flow(atlas, flow, clip.masks, clip.frames,
+                                   progress=progress and rank == 0)  # fmt: skip
         elapsed += time.perf_counter() - t0
         if world > 1:
             # Every process built the same atlas from the same seed; rank 0's copy is sent
@@ -712,13 +713,16 @@ def _check_same_run(group, device, fingerprint, cfg, dtype, flow, resume, ckpt_p
 
 
 @torch.no_grad()
-def _init_affine_from_flow(atlas: LayeredAtlas, flow, masks, frames) -> None:
+def _init_affine_from_flow(
+    atlas: LayeredAtlas, flow, masks, frames, progress: bool = False
+) -> None:
     from vecsketch.atlas.init import affine_from_flow
 
     for mapping, layer in ((atlas.mapping_fg, "foreground"), (atlas.mapping_bg, "background")):
         if mapping.kind != "grid":
             continue
-        aff = affine_from_flow(flow, masks, atlas.norm, layer=layer, frames=frames)
+        aff = affine_from_flow(flow, masks, atlas.norm, layer=layer, frames=frames,
+                               progress=progress)  # fmt: skip
         if aff is not None:
             mapping.affine.copy_(aff.to(mapping.affine))
 

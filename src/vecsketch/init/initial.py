@@ -66,7 +66,8 @@ def initial_strokes(
             None (the paper's copies).
         generator: random draws (on the frames' device).
         anchor: a :class:`~vecsketch.StrokeAnchor` whose last frame the strokes start from.
-        progress: show the warm-up's progress bar.
+        progress: show a progress bar over the stages (sampling, tracking, warm-up, widths)
+            and the warm-up's own bar.
     Returns:
         an :class:`InitialStrokes`.
 
@@ -81,6 +82,8 @@ def initial_strokes(
         >>> tuple(s.points.shape), tuple(s.widths.shape), s.source is None
         ((3, 5, 4, 2), (3, 5), True)
     """
+    from tqdm.auto import tqdm
+
     from vecsketch.init.strokes import cross_frame_init, framewise_init
     from vecsketch.init.tracking import track_strokes
     from vecsketch.init.warmup import warmup
@@ -88,32 +91,59 @@ def initial_strokes(
     c = config
     kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step,
               kind=c.init, length=c.stroke_length)  # fmt: skip
-    if c.frame_wise:
-        points = framewise_init(frames, c.num_strokes, **kw)
-        source = None
-    elif anchor is not None:
-        # the previous chunk's strokes, carried from the last anchored frame to the others
-        last = int(anchor.frames[-1])
-        src = anchor.points[-1].to(frames)
-        src_frames = torch.full((src.shape[0],), last, dtype=torch.long, device=frames.device)
-        if motion is not None:
-            points, _ = track_strokes(src, src_frames, motion)
+    # One bar step per stage: each stage works on all frames at once (batched), so there is no
+    # finer step to count without changing the order of the random draws. The warm-up shows
+    # its own bar (one step per optimisation step) beneath this one.
+    stages = ["sampling"]
+    if not c.frame_wise and motion is not None:
+        stages.append("tracking")
+    if not c.frame_wise and anchor is None and c.warmup_steps > 0:
+        stages.append("warm-up")
+    stages.append("widths")
+    bar = tqdm(total=len(stages), desc="initial strokes", unit="stage", leave=False,
+               disable=not progress)  # fmt: skip
+
+    started: list[str] = []
+
+    def stage(name: str) -> None:  # the previous stage is done: count it, name the next
+        if started:
+            bar.update()
+        started.append(name)
+        bar.set_postfix_str(name)
+
+    with bar:
+        stage("sampling")
+        if c.frame_wise:
+            points = framewise_init(frames, c.num_strokes, **kw)
+            source = None
+        elif anchor is not None:
+            # the previous chunk's strokes, carried from the last anchored frame to the others
+            last = int(anchor.frames[-1])
+            src = anchor.points[-1].to(frames)
+            src_frames = torch.full((src.shape[0],), last, dtype=torch.long, device=frames.device)
+            if motion is not None:
+                stage("tracking")
+                points, _ = track_strokes(src, src_frames, motion)
+            else:
+                points = src[None].expand(frames.shape[0], -1, -1, -1).clone()
+            points[anchor.frames.to(frames.device)] = anchor.points.to(frames)
+            source = (src, src_frames)
         else:
-            points = src[None].expand(frames.shape[0], -1, -1, -1).clone()
-        points[anchor.frames.to(frames.device)] = anchor.points.to(frames)
-        source = (src, src_frames)
-    else:
-        src, src_frames, points = cross_frame_init(frames, c.num_strokes, **kw)
-        if motion is not None:
-            points, _ = track_strokes(src, src_frames, motion)
-        if c.warmup_steps > 0:
-            if atlas is None:
-                raise ValueError("warmup_steps > 0 needs the atlas (atlas=...): the warm-up maps "
-                                 "the strokes through atlas.map_foreground")  # fmt: skip
-            points = warmup(points, atlas.map_foreground, src, src_frames, steps=c.warmup_steps,
-                            progress=progress)  # fmt: skip
-        source = (src, src_frames)
-    widths = _widths(c, points, generator, anchor)
+            src, src_frames, points = cross_frame_init(frames, c.num_strokes, **kw)
+            if motion is not None:
+                stage("tracking")
+                points, _ = track_strokes(src, src_frames, motion)
+            if c.warmup_steps > 0:
+                if atlas is None:
+                    raise ValueError("warmup_steps > 0 needs the atlas (atlas=...): the warm-up "
+                                     "maps the strokes through atlas.map_foreground")  # fmt: skip
+                stage("warm-up")
+                points = warmup(points, atlas.map_foreground, src, src_frames,
+                                steps=c.warmup_steps, progress=progress)  # fmt: skip
+            source = (src, src_frames)
+        stage("widths")
+        widths = _widths(c, points, generator, anchor)
+        bar.update()
     return InitialStrokes(points.detach(), widths.detach(), source)
 
 
