@@ -11,6 +11,7 @@ import math
 import numbers
 import os
 from collections.abc import Sequence
+from typing import Literal, overload
 
 import numpy as np
 import torch
@@ -113,6 +114,68 @@ def _number_text(
     return text + (" or None" if allow_none else "")
 
 
+# What the call returns, for the type checker: an int with integer=True, None only when
+# allow_none lets it through (an int is a float to a type checker).
+@overload
+def require_number(
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = ...,
+    maximum: float | None = ...,
+    exclusive_min: bool = ...,
+    exclusive_max: bool = ...,
+    allow_none: Literal[False] = ...,
+    integer: Literal[True],
+) -> int: ...
+@overload
+def require_number(
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = ...,
+    maximum: float | None = ...,
+    exclusive_min: bool = ...,
+    exclusive_max: bool = ...,
+    allow_none: Literal[False] = ...,
+    integer: Literal[False] = ...,
+) -> float: ...
+@overload
+def require_number(
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = ...,
+    maximum: float | None = ...,
+    exclusive_min: bool = ...,
+    exclusive_max: bool = ...,
+    allow_none: bool,
+    integer: Literal[True],
+) -> int | None: ...
+@overload
+def require_number(
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = ...,
+    maximum: float | None = ...,
+    exclusive_min: bool = ...,
+    exclusive_max: bool = ...,
+    allow_none: bool,
+    integer: Literal[False] = ...,
+) -> float | None: ...
+@overload
+def require_number(
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = ...,
+    maximum: float | None = ...,
+    exclusive_min: bool = ...,
+    exclusive_max: bool = ...,
+    allow_none: bool = ...,
+    integer: bool = ...,
+) -> float | int | None: ...
 def require_number(
     name: str,
     value: object,

@@ -165,7 +165,7 @@ def clean_stale_temporaries(folder: str | os.PathLike, *, recursive: bool = True
     for p in folder.rglob(pattern) if recursive else folder.glob(pattern):
         # ".{stem}.vstmp{pid}{suffix}": the writer's pid is the digits right after the marker
         # (a target without a suffix ends in them).
-        digits = re.match(r"\d*", p.name.rsplit(TEMP_MARKER, 1)[1]).group()
+        digits = re.match(r"\d*", p.name.rsplit(TEMP_MARKER, 1)[1]).group()  # type: ignore[union-attr]  # r"\d*" matches any string
         if not digits or not p.is_file():
             continue
         if _process_alive(int(digits)):  # our own or a concurrent writer's

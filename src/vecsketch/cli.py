@@ -453,14 +453,15 @@ def _prepare_out(path: str, *, resume: bool = False, force: bool = False,
         where = "is --out itself" if rel == "./" else f"lies in --out {out} as {rel}"
         what = "a folder this run writes into" if rel.endswith("/") else "a file this run writes"
         more = [r for n, r in clashes[1:] if n == name]
+        assert inputs is not None  # a clash names one of the inputs
         raise CliError(f"{name} {inputs[name]} {where}" + ("" if rel == "./" else f", {what}")
                        + (f" (and {len(more)} more of its files)" if more else "")
                        + "; vecsketch never overwrites or removes its own inputs: choose another "
                        "--out")  # fmt: skip
     if found.foreign:
-        listed = found.manifest is not None
+        listed = found.manifest
         theirs = [rel + (" (changed since vecsketch wrote it)"
-                         if listed and rel in found.manifest else "") for rel in found.foreign]  # fmt: skip
+                         if listed is not None and rel in listed else "") for rel in found.foreign]  # fmt: skip
         raise CliError(f"--out {out} holds files with names vecsketch writes that are not its "
                        f"own: {_few(theirs)}; vecsketch never removes or overwrites them"
                        + (" (not with --force either)" if force else "")

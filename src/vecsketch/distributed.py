@@ -195,10 +195,12 @@ def all_reduce_gradients(
     # Counts of processes that had a gradient, in the gradients' dtype: one collective.
     ref = params[0]
     had = torch.tensor([p.grad is not None for p in params], dtype=ref.dtype, device=ref.device)
+    grads = []
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-    all_reduce_sum([p.grad for p in params] + list(extra) + [had], group)
+        grads.append(p.grad)
+    all_reduce_sum(grads + list(extra) + [had], group)
     for p, n in zip(params, had.tolist(), strict=True):
         if n == 0:
             p.grad = None

@@ -391,6 +391,7 @@ def sketch_long_clip(
         raise ValueError("resume=True needs a checkpoint_dir")
 
     own_reader = not isinstance(source, (Clip, ClipReader))
+    frames: _InMemory | ClipReader
     if isinstance(source, Clip):
         frames = _InMemory(source)
     elif isinstance(source, ClipReader):

@@ -304,13 +304,18 @@ def motion_from_affine(clip: Clip, *, layer: str = "foreground") -> Motion:
     device, dtype = clip.frames.device, clip.frames.dtype
     if layer == "composite" and clip.masks is None:
         raise ValueError("layer='composite' needs clip.masks to tell foreground from background")
+    # The affines (and the composite's masks) were checked above: none is None here.
+    fg_affine, bg_affine = clip.foreground_affine, clip.background_affine
     if layer == "foreground":
-        fn = affine_point_map(clip.foreground_affine)
+        assert fg_affine is not None
+        fn = affine_point_map(fg_affine)
     elif layer == "background":
-        fn = affine_point_map(clip.background_affine)
+        assert bg_affine is not None
+        fn = affine_point_map(bg_affine)
     else:
-        fg = affine_point_map(clip.foreground_affine)
-        bg = affine_point_map(clip.background_affine)
+        assert fg_affine is not None and bg_affine is not None and clip.masks is not None
+        fg = affine_point_map(fg_affine)
+        bg = affine_point_map(bg_affine)
         masks = clip.masks
 
         def fn(src: int, dst: int, xy: torch.Tensor) -> torch.Tensor:

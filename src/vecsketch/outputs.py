@@ -152,7 +152,8 @@ def _is_output_dir(rel: str) -> bool:
     top, _, rest = rel.partition("/")
     if top not in OUTPUT_FOLDERS:
         return False
-    return not rest or (_DIR_RULES[top] is not None and _DIR_RULES[top].fullmatch(rest) is not None)
+    rule = _DIR_RULES[top]
+    return not rest or (rule is not None and rule.fullmatch(rest) is not None)
 
 
 def _walk(folder: Path) -> Iterator[tuple[str, os.DirEntry]]:

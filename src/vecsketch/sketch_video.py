@@ -229,12 +229,12 @@ def _check_header(header: Any) -> dict[str, Any]:
         raise _FileProblem(f"not a vecsketch sketch video (format {header.get('format')!r})")
     out: dict[str, Any] = {}
     for key in ("height", "width"):
-        v = header.get(key)
+        v: Any = header.get(key)
         whole = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
         if isinstance(v, bool) or not whole or v < 1:
             raise _FileProblem(f"its header's {key!r} must be a whole number >= 1, got {v!r}")
         out[key] = int(v)
-    fps = header.get("fps")
+    fps: Any = header.get("fps")
     number = isinstance(fps, (int, float)) and not isinstance(fps, bool)
     if not (number and math.isfinite(fps) and fps > 0):
         raise _FileProblem(f"its header's 'fps' must be a number > 0, got {fps!r}")

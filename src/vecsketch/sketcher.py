@@ -293,6 +293,7 @@ class VideoSketcher:
         run.save()
         shown = widths
         if c.visibility:
+            assert contours is not None  # made above whenever c.visibility
             shown = widths * stroke_visibility(points.detach(), contours.distance,
                                                threshold=c.visibility_threshold)  # fmt: skip
         timings["total_seconds"] = time.perf_counter() - t_start
@@ -429,6 +430,7 @@ class _Run:
         """Record the terms that run and write a fresh run's first checkpoint; the steps'
         generator, the loss history, and the parameter with its optimiser, widths and colours."""
         state, c = self.state, self.config
+        assert state is not None  # fit() made or resumed it first
         state["losses"] = {name: dict(loss=type(loss).__qualname__, weight=w)
                            for name, (loss, w) in terms.items()}  # fmt: skip
         if self.lead and self.path is not None and not self.path.is_file():
@@ -459,6 +461,7 @@ class _Run:
 
     def result(self, points, shown, widths, colors, atlas, motion, reanchor, timings) -> SketchVideo:
         c, clip, state = self.config, self.clip, self.state
+        assert state is not None  # fit() made or resumed it first
         meta = dict(config=c.to_dict(), history=self.history, timings=timings, source=clip.source,
                     losses=state["losses"], reanchored=[] if reanchor is None else reanchor.log,
                     semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip

@@ -209,6 +209,7 @@ def _length(text: str, what: str) -> tuple[float, str]:
     v = float(m.group(1)) if m else math.nan
     if not math.isfinite(v):
         raise ValueError(f"{what} must be a number with an optional unit ({_UNITS}), got {text!r}")
+    assert m is not None  # a finite v came from the match
     return v, m.group(2) or ""
 
 
@@ -298,6 +299,7 @@ def _check_transform(text: str, what: str) -> None:
                 "matrix(a b c d e f), translate(x [y]), scale(x [y]), rotate(a [cx cy]), "
                 "skewX(a) or skewY(a))"
             )
+        assert m is not None  # no match has no name: refused above
         pos = m.end()
 
 
@@ -485,8 +487,9 @@ def load_svg(path: str | os.PathLike, *, dtype: torch.dtype = torch.float32) -> 
             what = f'<{tag} id="{ident}">' if ident else f"<{tag}> #{counts[tag]}"
             if tag == "path":
                 _check_path_data(el.get("d", ""), what)
-            if el.get("transform") is not None:
-                _check_transform(el.get("transform"), what)
+            transform = el.get("transform")
+            if transform is not None:
+                _check_transform(transform, what)
             _check_presentation(el, what)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None

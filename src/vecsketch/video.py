@@ -493,6 +493,7 @@ class _Preprocess:
                     )
                 if not has_masks:
                     raise ValueError("crop='mask' needs masks (pass the masks folder)")
+                assert union is not None  # has_masks: the caller passed their union
                 top, left, side = mask_square(union[None])
                 self.white, self.box = True, (top, left, side, side)
             else:
@@ -514,6 +515,7 @@ class _Preprocess:
             return im
         if self.white:
             white = np.uint8(255)
+            assert mask is not None  # white is crop="mask": every frame has its mask
             im = np.where(mask[..., None], im, white)  # background white outside the mask
             return crop_pad(im, *self.box, white)
         return crop_pad(im, *self.box, np.uint8(0))
@@ -866,6 +868,7 @@ class ClipReader:
                     f"frames must all have the same size: {first} is {size[0]}x{size[1]} but "
                     f"{p} is {wh[0]}x{wh[1]}"
                 )
+        assert size is not None  # files is never empty: the folder's frames were found
         return size[1], size[0]
 
     def _scan_video(self, path: Path) -> tuple[int, int, int, float]:
@@ -885,6 +888,7 @@ class ClipReader:
         if not count:
             raise ValueError(f"video {path} has no decodable frames")
         _warn_truncated(path, count, promised)
+        assert hw is not None  # count > 0: the first frame was read
         return count, hw[0], hw[1], fps
 
     def _image(self, path: Path) -> np.ndarray:

@@ -97,7 +97,7 @@ class LayeredAtlas(nn.Module):
         self.config = config
         self.norm = Normalizer(height, width, num_frames, config.uv_scale)
         c = config
-        grid = dict(
+        grid: dict[str, Any] = dict(
             grid_coarsest=c.mapping_grid_coarsest,
             grid_finest=c.mapping_grid_finest,
             grid_levels=c.mapping_grid_levels,

@@ -149,7 +149,9 @@ class _Trainer:
         j = self._randint(d.w - 1, n_uni)
         idx = (t * d.h + i) * d.w + j
         if n_fg:
-            idx = torch.cat((idx, d.fg_anchors[self._randint(len(d.fg_anchors), n_fg)]))
+            fg = d.fg_anchors
+            assert fg is not None  # n_fg > 0 only with foreground anchors
+            idx = torch.cat((idx, fg[self._randint(len(fg), n_fg)]))
         return idx
 
     def _coords(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -292,6 +294,7 @@ class _Trainer:
                 jac = L.jacobian(p0, uv[s : s + n], uv[s + n : s + 2 * n], hx, hy, upp)
                 out[name] = L.rigidity_loss(jac, count=cnt(n_all))
         if cfg.residual_weight > 0 and res_f is not None:
+            assert res_b is not None  # both mappings are of one kind (mapping_kind)
             out["residual"] = (
                 L.sample_mean((res_f[:m] ** 2).sum(-1), cnt(4 * n_all))
                 + L.sample_mean((res_b[:m] ** 2).sum(-1), cnt(4 * n_all))
@@ -469,6 +472,7 @@ def fit_atlas(
                 "same checkpoint_dir"
             )
     if found:
+        assert ckpt_path is not None  # found means it is a file
         error = None
         try:
             state = _read_checkpoint(ckpt_path, fingerprint, cfg, world)

@@ -148,6 +148,7 @@ def export_all(
                 bar.update()
             elif f == "png":
                 bar.set_postfix_str(f)
+                assert sketch is not None  # rendered above for "png"
                 write_png_frames(sketch, out_dir / EXPORT_NAMES["png"])
                 out["png"] = out_dir / EXPORT_NAMES["png"]
                 bar.update()
@@ -234,6 +235,7 @@ def export_streamed(
     T, H, W = video.num_frames, video.height, video.width
 
     def read(a: int, b: int) -> torch.Tensor:
+        assert frames is not None  # read only where frames were given
         got = frames(a, b)
         if not isinstance(got, torch.Tensor) or tuple(got.shape) != (b - a, 3, H, W):
             raise ValueError(f"frames({a}, {b}) must return ({b - a}, 3, {H}, {W}) frames, got "
@@ -286,9 +288,9 @@ def export_streamed(
     if "preview" in fmts:
         k = min(3, T)  # contact_sheet's default rows, the same frames
         idx = sorted({round(i * (T - 1) / max(k - 1, 1)) for i in range(k)})
-        pics = torch.cat([read(i, i + 1) for i in idx]) if frames is not None else None
+        sheet_pics = torch.cat([read(i, i + 1) for i in idx]) if frames is not None else None
         out["preview"] = write_image(out_dir / EXPORT_NAMES["preview"],
-                                     contact_sheet(_part(video, idx), pics).clamp(0, 1))  # fmt: skip
+                                     contact_sheet(_part(video, idx), sheet_pics).clamp(0, 1))  # fmt: skip
     if "html" in fmts:
         original = _page_media(out, "input") if frames is not None else None
         overlay = _page_media(out, "overlay") if frames is not None else None

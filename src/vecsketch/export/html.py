@@ -444,6 +444,7 @@ def html_page(
     ]  # fmt: skip
     t = _html.escape(title)
     if viewer:
+        assert timing is not None  # viewer means a timing was found
         frames, fps, strokes = timing
         data = f' data-frames="{frames}" data-fps="{fps!r}" data-strokes="{strokes}"'
         movie_fps = playable_fps(fps, "movie") if fps > 0 else fps

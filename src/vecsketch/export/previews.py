@@ -124,7 +124,7 @@ def _frames(
     """(T, H, W, 3) uint8 frames and the frame rate of a source."""
     if isinstance(source, SketchVideo):
         images = render(source, background=background, scale=scale)
-        rate = source.fps if fps is None else fps
+        rate: float | None = source.fps if fps is None else fps
     elif isinstance(source, torch.Tensor):
         require_float("source", source)
         if source.dim() != 4 or source.shape[1] != 3 or source.shape[0] < 1:
@@ -267,12 +267,14 @@ class _FfmpegSink:
     def write(self, im: np.ndarray) -> None:
         if self.broken:
             return
+        assert self.proc.stdin is not None  # Popen(stdin=PIPE)
         try:
             self.proc.stdin.write(np.ascontiguousarray(im).tobytes())
         except BrokenPipeError:  # ffmpeg quit early; its message is read at close
             self.broken = True
 
     def close(self, ok: bool) -> None:
+        assert self.proc.stdin is not None  # Popen(stdin=PIPE)
         try:
             with contextlib.suppress(BrokenPipeError):
                 self.proc.stdin.close()

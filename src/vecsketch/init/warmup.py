@@ -83,6 +83,7 @@ def warmup(
         opt.zero_grad(set_to_none=True)
         loss = loss_fn(points=x)
         loss.backward()
+        assert x.grad is not None  # x requires grad: backward() filled it
         x.grad[frozen] = 0.0
         opt.step()
         sched.step()

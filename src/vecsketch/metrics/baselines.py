@@ -131,6 +131,7 @@ def hed_sketch(
     dilate = require_dilate("dilate", dilate)
     edges = hed_contours(clip.frames, threshold, model=model, path=path, batch=batch)
     if masked:
+        assert clip.masks is not None  # checked above
         edges = edges & dilate_masks(clip.masks, dilate)
     white = 1.0 - edges.to(clip.frames.dtype)
     return white.expand(-1, 3, -1, -1).contiguous()
