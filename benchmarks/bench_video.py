@@ -3,6 +3,13 @@
     python benchmarks/bench_video.py --json out/video.json --sheets docs/images   # all 5 clips
     python benchmarks/bench_video.py --clips dog --quick                          # minutes
     python benchmarks/bench_video.py --step-cost-only --json out/step.json        # issue 11.1
+    python benchmarks/bench_video.py --clips dog --set contour_target=hed          # a variant
+
+``--set KEY=VALUE`` (repeatable) changes one SketchConfig field of "ours" only (the value is
+read as JSON where it parses, else taken as a string: ``--set trajectory=bernstein --set
+trajectory_window=12``), so that a variant is measured against the same baselines in the same
+table; the overrides are printed and recorded in ``--json`` (``overrides``, and each clip's
+``settings`` are ours').
 
 Clips: the synthetic clip (24 frames, 128 x 128, exact ground-truth motion), and the DAVIS clips of
 ../shared/data at the paper's crop (``crop="mask", size=224``, 50 frames): blackswan (easy) and
@@ -46,6 +53,7 @@ chunked step to the sum of its chunks' unchunked times.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -80,6 +88,28 @@ def load(name: str, quick: bool):
     root = shared_data_path(name)
     return load_clip(root / "frames", masks=root / "masks", crop="mask", size=224,
                      max_frames=16 if quick else 50)  # fmt: skip
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """``["KEY=VALUE", ...]`` -> {KEY: value}: JSON where the value parses (numbers, true,
+    null, lists), else the string; every KEY must be a SketchConfig field (checked with its
+    value when the config is made)."""
+    from vecsketch import SketchConfig
+
+    known = {f.name for f in dataclasses.fields(SketchConfig)}
+    out: dict = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        if key not in known:
+            raise SystemExit(f"--set {key}: not a SketchConfig field (fields: {sorted(known)})")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
 
 
 def settings(quick: bool, steps: int | None):
@@ -219,6 +249,7 @@ def run_clip(name: str, args) -> dict:
 
     clip = load(name, args.quick)
     cfg = settings(args.quick, args.steps)
+    ours_cfg = cfg.replace(**args.overrides)  # --set: ours only; the baselines stay
     print(f"\n== {name}: {clip.num_frames} frames {clip.height}x{clip.width}", flush=True)
     motion = default_motion(clip)
     fields = {f: compute_flow(clip, method=f) for f in FLOWS}  # cached: evaluate reads them again
@@ -227,9 +258,9 @@ def run_clip(name: str, args) -> dict:
     if clip.foreground_affine is None:  # real clips: re-measure jitter against another flow
         independent = motion_from_flow(fields["farneback"], clip.masks)
     rows, videos, timings = [], [], {}
-    atlas = trained_atlas(name, clip, cfg, args.atlas_cache, args.quick, timings)
+    atlas = trained_atlas(name, clip, ours_cfg, args.atlas_cache, args.quick, timings)
     paper = SketchConfig.paper(**{k: getattr(cfg, k) for k in ("num_strokes", "steps", "progress")})
-    methods = [("ours", cfg), ("frame-wise", cfg.replace(frame_wise=True))]
+    methods = [("ours", ours_cfg), ("frame-wise", cfg.replace(frame_wise=True))]
     if not args.no_paper:
         methods.append(("paper", paper))
     for method, method_cfg in methods:
@@ -270,7 +301,7 @@ def run_clip(name: str, args) -> dict:
         contact_sheet(clip, videos[:2], path)
         print(f"  6. read the contact sheet by eye (the object in every row): {path}")
     return dict(clip=name, frames=clip.num_frames, size=[clip.height, clip.width],
-                settings=cfg.to_dict(), rows=rows, timings=timings, targets=checks,
+                settings=ours_cfg.to_dict(), overrides=args.overrides, rows=rows, timings=timings, targets=checks,
                 flow_floor=floor.mean, flow_floor_per_pair=floor.per_pair.tolist(),
                 hed=hed is not None,
                 all_met=all(v["met"] is not False for v in checks.values()))  # fmt: skip
@@ -365,11 +396,17 @@ def main() -> None:
                     "target 7 compares our end-to-end time per clip with it")
     ap.add_argument("--save", help="folder to save the sketch videos in")
     ap.add_argument("--json", help="write the results as JSON")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
+                    help="a SketchConfig field of 'ours' only (repeatable; JSON value, else a string)")
     args = ap.parse_args()
+    args.overrides = parse_overrides(args.overrides)
+    if args.overrides:
+        print(f"ours with {args.overrides}", flush=True)
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", message="no CLIP weights")
     results: dict = dict(threads=args.threads, time=time.strftime("%Y-%m-%d %H:%M:%S"),
-                         load=os.getloadavg(), torch=torch.__version__)  # fmt: skip
+                         load=os.getloadavg(), torch=torch.__version__,
+                         overrides=args.overrides)  # fmt: skip
     if not args.step_cost_only:
         results["clips"] = [run_clip(name, args) for name in args.clips]
         print("\n== summary")

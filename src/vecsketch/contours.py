@@ -8,6 +8,9 @@ sketch with the contours (:class:`vecsketch.losses.EdgeStructureLoss`).
 
 - :func:`contour_map`: thin contours of images, as a person would draw them (Canny with
   per-image thresholds, plus the masks' silhouette).
+- :func:`hed_maps`: the same kind of map from HED (:mod:`vecsketch.edges`): its 1-px contours
+  plus the silhouette, and its soft map, from one forward pass
+  (``SketchConfig(contour_target="hed")``).
 - :func:`silhouette`: the outline of bool masks.
 - :func:`distance_to_region`: Euclidean distance in pixels to a region (0 on it).
 - :func:`region_from_alpha`: the object's region from a foreground alpha;
@@ -31,10 +34,19 @@ from vecsketch._opencv import require_cv2
 from vecsketch.imaging import gaussian_blur, luma
 
 if TYPE_CHECKING:  # annotations only: no import of the atlas at run time
+    import os
+
     from vecsketch.atlas import LayeredAtlas
+    from vecsketch.edges import HED
+
+#: What a run's contour maps are made of (``SketchConfig.contour_target``): Canny's
+#: (:func:`contour_map`), HED's (:func:`hed_maps`), or HED's with the edge loss on its soft map.
+CONTOUR_TARGETS = ("contours", "hed", "hed_soft")
 
 __all__ = [
+    "CONTOUR_TARGETS",
     "contour_map",
+    "hed_maps",
     "distance_to_region",
     "object_region",
     "region_from_alpha",
@@ -120,6 +132,60 @@ def contour_map(
         if masks is not None:
             result |= silhouette(masks)
     return result.to(x.dtype)
+
+
+def _near_object(masks: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) bool: the masks grown by two pixels (where contour maps keep edges)."""
+    return F.max_pool2d(masks.to(torch.float32), 5, stride=1, padding=2) > 0
+
+
+def hed_maps(
+    images: torch.Tensor,
+    masks: torch.Tensor | None = None,
+    *,
+    threshold: float = 0.5,
+    model: HED | None = None,
+    path: str | os.PathLike | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """HED's contour map and soft edge map of images, from one forward pass.
+
+    The contours are HED's 1-px ridges (:func:`vecsketch.edges.hed_contours`: non-maximum
+    suppression across the edge, then ``>= threshold``); with masks, as :func:`contour_map`,
+    they are kept on the masks grown by two pixels and the silhouette is added, and the soft
+    map is zeroed outside that region. About 0.5 s per 224x224 frame on one core: compute it
+    once per clip (:meth:`vecsketch.init.Contours.of` does, for every consumer of a run).
+
+    Args:
+        images: (B, 3, H, W) RGB in [0, 1], float32/float64.
+        masks: (B, 1, H, W) bool object masks, or None.
+        threshold: minimum edge probability of a contour pixel.
+        model, path: the :class:`~vecsketch.edges.HED` (on the images' device and dtype) or
+            its weights file (:func:`vecsketch.edges.load_hed`; a missing file raises one line
+            naming the install command).
+    Returns:
+        ``(contours, soft)``: (B, 1, H, W) each, the images' dtype and device; contours in
+        {0, 1}, soft in [0, 1]; no gradient.
+    """
+    # vecsketch.edges holds the network (torch.nn, h5py on load): imported when HED is asked for.
+    from vecsketch import edges
+
+    x = require_float("images", require_tensor("images", images))
+    if x.dim() != 4 or x.shape[1] != 3:
+        raise ValueError(f"images must have shape (B, 3, H, W) RGB, got {describe(x)}")
+    if masks is not None:
+        require_tensor("masks", masks)
+        if tuple(masks.shape) != (x.shape[0], 1, *x.shape[2:]):
+            raise ValueError(
+                f"masks must have shape {(x.shape[0], 1, *x.shape[2:])}, got {tuple(masks.shape)}"
+            )
+        masks = masks.bool()
+    soft = edges.hed_edges(x.detach(), model=model, path=path).to(x.dtype)
+    ridges = edges.edge_nms(soft, threshold)
+    if masks is not None:
+        near = _near_object(masks).to(x.device)
+        ridges = (ridges & near) | silhouette(masks)
+        soft = soft * near.to(soft.dtype)
+    return ridges.to(x.dtype), soft
 
 
 def distance_to_region(masks: torch.Tensor) -> torch.Tensor:

@@ -115,14 +115,17 @@ class SketchStep:
         return dict(res.terms, total=res.total), seconds
 
 
-def snapshot(state: dict, phase: str, done: int, points, opt, g, history) -> None:
+def snapshot(state: dict, phase: str, done: int, points, opt, g, history, trajectory=None) -> None:
     """Record a finished step in the run's ``state`` (copies: a later interruption cannot
     corrupt them): the phase's count of finished steps, the points, Adam's state, the
-    generator and the loss history."""
+    generator and the loss history (and a :class:`~vecsketch.trajectory.BernsteinTrajectory`'s
+    coefficients as ``"coeffs"``)."""
     state["done"] = dict(state["done"], **{phase: done})
     state.update(points=points.detach().cpu().clone(),
                  optimizer=copy.deepcopy(opt.state_dict()), rng=g.get_state(),
                  history=list(history))  # fmt: skip
+    if trajectory is not None:
+        state["coeffs"] = trajectory.coeffs.detach().cpu().clone()
 
 
 def run_sketch_phase(
@@ -143,6 +146,7 @@ def run_sketch_phase(
     timings: dict | None = None,
     lead: bool = True,
     flag: Any = None,
+    trajectory: Any = None,
 ) -> None:
     """Run the rest of one phase: steps ``state["done"][phase] .. total - 1``.
 
@@ -163,6 +167,10 @@ def run_sketch_phase(
         timings: per-stage seconds of the last step go here (``step_<stage>_seconds``).
         lead: this process shows progress.
         flag: an :class:`~vecsketch.interrupt.InterruptFlag` shared by the run's phases.
+        trajectory: a :class:`~vecsketch.trajectory.BernsteinTrajectory` whose coefficients
+            ``optimizer`` moves (``trajectory="bernstein"``); ``points`` is then ``B @ c``, kept
+            in step: each step's point gradient becomes ``B^T`` of it, the coefficients are
+            clamped to the box, and re-anchored strokes are refitted. None: free points.
 
     Raises ``FloatingPointError`` naming the step when the loss stops being finite, and
     ``KeyboardInterrupt`` after saving when the run is stopped.
@@ -181,6 +189,8 @@ def run_sketch_phase(
             moved = reanchor(points, optimizer, s, total, generator)
             if moved:
                 runner.write(f"step {s}: re-anchored {moved} strokes")
+                if trajectory is not None:
+                    trajectory.refit(points, torch.tensor(reanchor.log[-1]["moved"]), optimizer)
         for group in optimizer.param_groups:
             group["lr"] = c.lr * (cosine_lr(s, total, c.lr_final) if with_frames else c.lr_final)
         optimizer.zero_grad(set_to_none=True)
@@ -188,14 +198,21 @@ def run_sketch_phase(
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"the loss became {logs['total']} at {phase} step {s}: {logs}")
         t0 = time.perf_counter()
+        if trajectory is not None:
+            trajectory.pull_gradient(points)  # dL/dc = B^T dL/dp
         optimizer.step()
-        with torch.no_grad():
-            points.copy_(torch.maximum(torch.minimum(points, hi), lo))
+        if trajectory is not None:
+            # every point is a convex combination of coefficients: they keep it in the box
+            trajectory.clamp_(lo, hi)
+            trajectory.write_points(points)
+        else:
+            with torch.no_grad():
+                points.copy_(torch.maximum(torch.minimum(points, hi), lo))
         seconds["optimizer"] = time.perf_counter() - t0
         if timings is not None:
             timings.update({f"step_{k}_seconds": v for k, v in seconds.items()})
         history.append(dict(logs, phase=phase, step=s))
-        snapshot(state, phase, s + 1, points, optimizer, generator, history)  # the step is done
+        snapshot(state, phase, s + 1, points, optimizer, generator, history, trajectory)  # the step is done
         return logs
 
     on_step = None

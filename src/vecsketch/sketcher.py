@@ -60,6 +60,7 @@ from vecsketch.losses.terms import semantic_weight as _semantic_weight
 from vecsketch.motion import clip_motion
 from vecsketch.optimize import SketchStep, StepInfo, run_sketch_phase
 from vecsketch.sketch_video import SketchVideo
+from vecsketch.trajectory import BernsteinTrajectory
 from vecsketch.video import Clip
 from vecsketch.visibility import stroke_visibility
 
@@ -179,9 +180,12 @@ class VideoSketcher:
             options = dict(self.config.semantic_options)
             # The sketcher picks the frames of a step (frames_per_step): the loss uses them all.
             options.setdefault("frames_per_step", None)
+            # the weights-free fallback compares with the run's contour target
+            target = self.config.contour_target
+            fallback = None if target == "contours" else dict(target=target)
             self._semantic = losses.semantic_loss(self.config.clip_weights, name=self.config.clip_model,
                                            device=torch.device(self.config.device),
-                                           semantic_options=options)  # fmt: skip
+                                           semantic_options=options, fallback_options=fallback)  # fmt: skip
         return self._semantic
 
     def semantic_weight(self) -> float:
@@ -189,13 +193,19 @@ class VideoSketcher:
         (:func:`~vecsketch.losses.terms.semantic_weight`)."""
         return _semantic_weight(self.config, self.semantic_loss())
 
-    def loss_terms(self, clip: Clip, atlas=None, motion=None, anchor=None) -> dict:
+    def loss_terms(self, clip: Clip, atlas=None, motion=None, anchor=None, contours=None) -> dict:
         """name -> (loss, weight) of every term of this run (:func:`~vecsketch.losses.terms.loss_terms`
-        with this sketcher's semantic, consistency and extra losses)."""
+        with this sketcher's semantic, consistency and extra losses). With the run's HED
+        :class:`~vecsketch.init.Contours`, an :class:`~vecsketch.losses.EdgeStructureLoss` on
+        an HED target reads their maps (computed once) instead of running HED every step."""
         c = self.config
         wants_semantic = c.w_semantic is None or c.w_semantic > 0
+        semantic = self.semantic_loss() if wants_semantic else None
+        if (contours is not None and contours.soft is not None
+                and isinstance(semantic, losses.EdgeStructureLoss) and semantic.target.startswith("hed")):  # fmt: skip
+            semantic = semantic.with_target_maps(contours.soft if semantic.target == "hed_soft" else contours.maps)
         return loss_terms(c, height=clip.height, width=clip.width, num_frames=len(clip),
-                          semantic=self.semantic_loss() if wants_semantic else None,
+                          semantic=semantic,
                           atlas=atlas, motion=motion,
                           region=object_region(clip.masks, atlas, len(clip)),
                           consistency=self._consistency, extra=self.extra_losses,
@@ -265,19 +275,23 @@ class VideoSketcher:
         timings["atlas_seconds"] = time.perf_counter() - t_start
         with _timed(timings, "flow_seconds"):
             motion = self.motion_of(clip) if _needs_motion(c, clip) else None
+        targets = _targets(clip, c.mask_targets)
+        # HED costs about 0.5 s a frame: computed once, read by every consumer of the contours
+        contours = None if c.contour_target == "contours" else Contours.of(targets, clip.masks, target=c.contour_target)
         if run.state is None:
             with _timed(timings, "init_seconds"):
                 init = initial_strokes(c, clip.frames, masks=clip.masks, atlas=atlas, anchor=anchor,
                                        motion=motion if c.track_init else None,
+                                       contours=None if contours is None else contours.maps,
                                        generator=torch.Generator(device=run.device).manual_seed(c.seed),
                                        progress=c.progress and run.lead)  # fmt: skip
                 run.new_state(_broadcast_strokes(init, run.group))
-        terms = self.loss_terms(clip, atlas, motion, anchor)
+        terms = self.loss_terms(clip, atlas, motion, anchor, contours)
         frame_terms, point_terms = route_terms(terms, available=run.available(atlas, motion))
         points, widths, colors, opt = run.begin(terms)
-        targets = _targets(clip, c.mask_targets)
         reanchors = motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
-        contours = Contours.of(targets, clip.masks) if reanchors or c.visibility else None
+        if contours is None and (reanchors or c.visibility):
+            contours = Contours.of(targets, clip.masks)
         reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group) if reanchors else None
         step = SketchStep(combined(frame_terms), combined(point_terms), targets, widths, colors,
                           c.frames_per_step, c.frames_per_chunk, clip.masks, run.group, atlas, motion)  # fmt: skip
@@ -289,7 +303,8 @@ class VideoSketcher:
                 run_sketch_phase(phase, step=step, points=points, optimizer=opt, generator=run.generator,
                                  total=total, config=c, state=run.state, history=run.history,
                                  with_frames=with_frames, save=run.saver(), reanchor=reanchor,
-                                 callback=callback, timings=timings, lead=run.lead, flag=flag)  # fmt: skip
+                                 callback=callback, timings=timings, lead=run.lead, flag=flag,
+                                 trajectory=run.trajectory)  # fmt: skip
         run.save()
         shown = widths
         if c.visibility:
@@ -374,6 +389,7 @@ class _Run:
     state: dict | None = None
     generator: torch.Generator | None = None
     history: list | None = None
+    trajectory: BernsteinTrajectory | None = None  # trajectory="bernstein": Adam's parameter
 
     @property
     def lead(self) -> bool:
@@ -441,10 +457,27 @@ class _Run:
         widths = state["widths"].to(self.device, self.dtype)
         colors = torch.zeros(c.num_strokes, 4, dtype=self.dtype, device=self.device)
         colors[:, 3] = 1.0
-        opt = torch.optim.Adam([points], lr=c.lr)
+        if c.trajectory == "bernstein":
+            self.trajectory = self.bernstein(points)
+        opt = torch.optim.Adam([points if self.trajectory is None else self.trajectory.coeffs], lr=c.lr)
         if state.get("optimizer") is not None:
             opt.load_state_dict(state["optimizer"])
         return points, widths, colors, opt
+
+    def bernstein(self, points: torch.Tensor) -> BernsteinTrajectory:
+        """The trajectory of a ``trajectory="bernstein"`` run: the checkpoint's coefficients,
+        else the least-squares fit to the initial points; ``points`` is set to ``B @ c``."""
+        c = self.config
+        traj = BernsteinTrajectory.fit(points.detach(), degree=c.trajectory_degree,
+                                       window=c.trajectory_window)  # fmt: skip
+        saved = self.state.get("coeffs")
+        if saved is not None:
+            if tuple(saved.shape) != tuple(traj.coeffs.shape):
+                raise ValueError(f"cannot resume from {self.path}: its trajectory coefficients are "
+                                 f"{tuple(saved.shape)}, this run's {tuple(traj.coeffs.shape)}")  # fmt: skip
+            traj = BernsteinTrajectory(traj.basis, saved.to(points.device, points.dtype))
+        traj.write_points(points)
+        return traj
 
     def save(self) -> None:
         if self.lead and self.path is not None:

@@ -52,6 +52,7 @@ def initial_strokes(
     generator: torch.Generator | None = None,
     anchor: Any = None,
     progress: bool = False,
+    contours: torch.Tensor | None = None,
 ) -> InitialStrokes:
     """The strokes a run starts from (see the module docstring).
 
@@ -67,6 +68,9 @@ def initial_strokes(
         generator: random draws (on the frames' device).
         anchor: a :class:`~vecsketch.StrokeAnchor` whose last frame the strokes start from.
         progress: show the warm-up's progress bar.
+        contours: (T, 1, H, W) contour maps to place ``init="contours"`` strokes on (the run's
+            :class:`~vecsketch.init.Contours` maps, HED's with ``contour_target="hed"``); None:
+            Canny's (:func:`~vecsketch.contours.contour_map`).
     Returns:
         an :class:`InitialStrokes`.
 
@@ -87,7 +91,7 @@ def initial_strokes(
 
     c = config
     kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step,
-              kind=c.init, length=c.stroke_length)  # fmt: skip
+              kind=c.init, length=c.stroke_length, contours=contours)  # fmt: skip
     if c.frame_wise:
         points = framewise_init(frames, c.num_strokes, **kw)
         source = None

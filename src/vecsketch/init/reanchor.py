@@ -170,20 +170,41 @@ def reanchor_strokes(
 @dataclass
 class Contours:
     """The targets' contour maps and their distance fields, computed once per run (the
-    re-anchoring and the visibility fade read them).
+    initialisation, the re-anchoring, the visibility fade and the weights-free edge loss read
+    them).
 
     Attributes:
         maps: (T, 1, H, W) float contour maps in {0, 1}.
         distance: (T, 1, H, W) float pixels from the nearest contour pixel.
+        target: what the maps are (``SketchConfig.contour_target``): ``"contours"``, ``"hed"``
+            or ``"hed_soft"``.
+        soft: (T, 1, H, W) HED's soft edge map (the HED targets), else None.
     """
 
     maps: torch.Tensor
     distance: torch.Tensor
+    target: str = "contours"
+    soft: torch.Tensor | None = None
 
     @classmethod
-    def of(cls, targets: torch.Tensor, masks: torch.Tensor | None = None) -> Contours:
+    def of(
+        cls,
+        targets: torch.Tensor,
+        masks: torch.Tensor | None = None,
+        *,
+        target: str = "contours",
+        model=None,
+    ) -> Contours:
         """The contours of ``targets`` (T, 3, H, W) in [0, 1] (the object's silhouette and main
-        edges; ``masks`` (T, 1, H, W) bool or None).
+        edges; ``masks`` (T, 1, H, W) bool or None): the one place a run decides which map
+        its consumers read.
+
+        Args:
+            target: ``"contours"`` (:func:`~vecsketch.contours.contour_map`, Canny) or
+                ``"hed"`` / ``"hed_soft"`` (:func:`~vecsketch.contours.hed_maps`: HED's 1-px
+                contours plus the silhouette, and the soft map in ``soft``).
+            model: an :class:`~vecsketch.edges.HED` on the targets' device and dtype for the
+                HED targets (None: :func:`~vecsketch.edges.load_hed`).
 
         Example:
             >>> from vecsketch.data import synthetic_clip
@@ -193,8 +214,16 @@ class Contours:
             >>> tuple(c.maps.shape), bool((c.distance[c.maps > 0.5] == 0).all())
             ((2, 1, 32, 32), True)
         """
-        maps = contour_map(targets, masks)
-        return cls(maps, distance_to_region(maps > 0.5).to(targets.device))
+        from vecsketch.contours import CONTOUR_TARGETS, hed_maps
+
+        if target not in CONTOUR_TARGETS:
+            raise ValueError(f"target must be one of {list(CONTOUR_TARGETS)}, got {target!r}")
+        soft = None
+        if target == "contours":
+            maps = contour_map(targets, masks)
+        else:
+            maps, soft = hed_maps(targets, masks, model=model)
+        return cls(maps, distance_to_region(maps > 0.5).to(targets.device), target, soft)
 
 
 class ReanchorPolicy:

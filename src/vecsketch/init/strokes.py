@@ -241,7 +241,7 @@ def _sample_all(
 
 
 def _candidates(
-    frames, n, saliency, masks, generator, temperature, use_xdog, kind
+    frames, n, saliency, masks, generator, temperature, use_xdog, kind, given=None
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """What both initialisations share: ``(frames, contours or None, candidate start points
     (T, n, 2))``, n points sampled per frame from :func:`stroke_probability`.
@@ -251,7 +251,7 @@ def _candidates(
     """
     require_positive_int("n", n)
     frames = _check_frames(frames)
-    contours = _contours(frames, masks, kind)
+    contours = _contours(frames, masks, kind, given)
     prob = stroke_probability(frames, saliency=saliency, masks=masks, use_xdog=use_xdog,
                               contours=contours)  # fmt: skip
     return frames, contours, _sample_all(prob, n, temperature, generator)
@@ -269,6 +269,7 @@ def cross_frame_init(
     use_xdog: bool = True,
     kind: str = "paper",
     length: float = 0.08,
+    contours: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The paper's cross-frame initialisation (module docstring), before the warm-up.
 
@@ -282,13 +283,16 @@ def cross_frame_init(
         kind: ``"paper"`` (saliency x (1 - XDoG), random walks) or ``"contours"`` (saliency x
             contours, straight strokes along them): :data:`INIT_KINDS`.
         length: stroke length of ``kind="contours"``, a fraction of the canvas's long side.
+        contours: (T, 1, H, W) contour maps in {0, 1} to use with ``kind="contours"`` (e.g.
+            HED's, :func:`~vecsketch.contours.hed_maps`); None: :func:`contour_map` of the
+            frames and masks.
     Returns:
         ``(source_points, source_frames, points)``: (N, 4, 2) strokes in their source frames,
         (N,) int64 source frame indices, and (T, N, 4, 2) the same strokes copied to every frame
         (an independent tensor, ready to warm up).
     """
     frames, contours, cand = _candidates(frames, n, saliency, masks, generator, temperature,
-                                         use_xdog, kind)  # fmt: skip
+                                         use_xdog, kind, contours)  # fmt: skip
     t, _, h, w = frames.shape
     pick = torch.randperm(t * n, generator=generator, device=frames.device)[:n]
     source_frames = torch.div(pick, n, rounding_mode="floor")
@@ -310,6 +314,7 @@ def framewise_init(
     use_xdog: bool = True,
     kind: str = "paper",
     length: float = 0.08,
+    contours: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Independent initialisation of every frame (the frame-wise baseline).
 
@@ -317,18 +322,25 @@ def framewise_init(
     frame t's n-th sampled point; strokes of different frames are unrelated.
     """
     frames, contours, cand = _candidates(frames, n, saliency, masks, generator, temperature,
-                                         use_xdog, kind)  # fmt: skip
+                                         use_xdog, kind, contours)  # fmt: skip
     t, _, h, w = frames.shape
     which = torch.arange(t, device=frames.device).repeat_interleave(n)
     strokes = _shape(cand.reshape(t * n, 2), which, contours, h, w, step, length, generator)
     return strokes.view(t, n, 4, 2)
 
 
-def _contours(frames: torch.Tensor, masks: torch.Tensor | None, kind: str) -> torch.Tensor | None:
+def _contours(
+    frames: torch.Tensor, masks: torch.Tensor | None, kind: str, given: torch.Tensor | None = None
+) -> torch.Tensor | None:
     if kind not in INIT_KINDS:
         raise ValueError(f"kind must be one of {INIT_KINDS}, got {kind!r}")
     if kind == "paper":
-        return None
+        return None  # the paper's init samples on XDoG, not on contours
+    if given is not None:
+        t, _, h, w = frames.shape
+        given = require_tensor("contours", given)
+        require_shape("contours", given, (t, 1, h, w), f"(T, 1, H, W) = ({t}, 1, {h}, {w})")
+        return given.to(frames.dtype)
     m = _check_masks(masks, frames)
     return contour_map(frames, None if m is None else (m > 0.5)[:, None])
 

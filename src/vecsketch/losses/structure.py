@@ -17,19 +17,23 @@ default 5 levels gradients reach strokes from a few tens of pixels.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
-from vecsketch._checks import require_positive_int
+from vecsketch._checks import describe, require_float, require_positive_int, require_tensor
 
 # Re-exported: the contours have their own home (the initialisation and visibility use them).
-from vecsketch.contours import contour_map, silhouette
+from vecsketch.contours import contour_map, hed_maps, silhouette
 from vecsketch.imaging import gaussian_blur, gradient_magnitude, luma
 from vecsketch.imaging import ink as ink_map  # the metrics' ink too: one definition of ink
 from vecsketch.losses.base import LossContext, SketchLoss, _check_image_inputs
+
+#: What EdgeStructureLoss compares the ink with (``target=``).
+_TARGETS = ("contours", "gradient", "hed", "hed_soft")
 
 __all__ = ["EdgeStructureLoss", "edge_map", "contour_map", "silhouette", "ink_map"]
 
@@ -63,8 +67,18 @@ class EdgeStructureLoss(SketchLoss):
         edge_sigma: pre-blur of the target before its gradient, in pixels.
         eps: added to each level's normaliser (keeps edge-free targets finite).
         target: ``"contours"`` (default: :func:`contour_map`, thin lines where a person would
-            draw, the silhouette included) or ``"gradient"`` (:func:`edge_map`: every
-            gradient, fur and texture included, as strokes of grey).
+            draw, the silhouette included), ``"gradient"`` (:func:`edge_map`: every
+            gradient, fur and texture included, as strokes of grey), ``"hed"`` (HED's 1-px
+            contours plus the silhouette, :func:`~vecsketch.contours.hed_maps`) or
+            ``"hed_soft"`` (HED's soft map, zeroed off the object when masks are given).
+            HED costs about 0.5 s per 224x224 frame: a sketch run computes it once per clip
+            and hands the maps over (:meth:`with_target_maps`); without them the loss runs
+            the network on every call (the HED weights: one line naming the install command
+            when they are missing).
+
+    Attributes:
+        target_maps: (T, 1, H, W) precomputed target maps of a clip's frames, indexed by the
+            context's ``frames`` (None: computed from ``targets`` on every call).
     """
 
     requires = ("rendered", "targets")
@@ -95,15 +109,51 @@ class EdgeStructureLoss(SketchLoss):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         self.sigma0, self.edge_sigma, self.eps = float(sigma0), float(edge_sigma), float(eps)
-        if target not in ("contours", "gradient"):
-            raise ValueError(f"target must be 'contours' or 'gradient', got {target!r}")
+        if target not in _TARGETS:
+            raise ValueError(f"target must be one of {list(_TARGETS)}, got {target!r}")
         self.target = target
+        self.target_maps: torch.Tensor | None = None
+        self._hed: dict = {}  # (dtype, device) -> HED, loaded on first use (not a submodule)
+
+    def with_target_maps(self, maps: torch.Tensor) -> EdgeStructureLoss:
+        """A copy of this loss that compares with ``maps`` (T, 1, H, W) in [0, 1], one per
+        frame of the clip, instead of computing its target from the step's images (HED once
+        per clip rather than per step). This loss is left as it was."""
+        maps = require_float("maps", require_tensor("maps", maps))
+        if maps.dim() != 4 or maps.shape[1] != 1:
+            raise ValueError(f"maps must have shape (T, 1, H, W), got {describe(maps)}")
+        out = copy.copy(self)
+        out.target_maps = maps.detach()
+        return out
 
     def target_map(self, targets: torch.Tensor, masks: torch.Tensor | None = None) -> torch.Tensor:
         """What the sketch's ink should look like: (B, 1, H, W) in [0, 1], no gradient."""
         if self.target == "contours":
             return contour_map(targets, masks, sigma=self.edge_sigma)
-        return edge_map(targets, sigma=self.edge_sigma)
+        if self.target == "gradient":
+            return edge_map(targets, sigma=self.edge_sigma)
+        from vecsketch.edges import load_hed  # lazily: the network and its weights
+
+        key = (targets.dtype, targets.device)
+        if key not in self._hed:
+            self._hed[key] = load_hed(dtype=targets.dtype, device=targets.device)
+        ridges, soft = hed_maps(targets, masks, model=self._hed[key])
+        return soft if self.target == "hed_soft" else ridges
+
+    def _stored_maps(self, ctx: LossContext, like: torch.Tensor) -> torch.Tensor:
+        """The precomputed maps of the context's frames, checked against the images."""
+        maps = self.target_maps
+        assert maps is not None
+        frames = ctx.frames
+        if frames is None:
+            frames = torch.arange(like.shape[0], device=maps.device)
+        frames = frames.to(maps.device)
+        if frames.numel() and (int(frames.min()) < 0 or int(frames.max()) >= maps.shape[0]):
+            raise ValueError(f"frames {frames.tolist()} index past the {maps.shape[0]} target maps")
+        if tuple(maps.shape[2:]) != tuple(like.shape[2:]):
+            raise ValueError(f"target_maps are {tuple(maps.shape[2:])} pixels, the rendered "
+                             f"images {tuple(like.shape[2:])}")  # fmt: skip
+        return maps[frames].to(like.dtype)
 
     def pyramid(self, maps: torch.Tensor) -> list[torch.Tensor]:
         """(B, 1, H, W) -> list of blurred levels, level l at resolution H / 2^l."""
@@ -121,7 +171,10 @@ class EdgeStructureLoss(SketchLoss):
                 f"{tuple(masks.shape)}"
             )
         with torch.no_grad():
-            tgt = self.pyramid(self.target_map(targets.to(rendered.dtype), masks))
+            if self.target_maps is not None:
+                tgt = self.pyramid(self._stored_maps(ctx, rendered))
+            else:
+                tgt = self.pyramid(self.target_map(targets.to(rendered.dtype), masks))
         ink = self.pyramid(ink_map(rendered))
         total = rendered.new_zeros(())
         # The pyramid can stop early on small images: zip drops the unused weights.
