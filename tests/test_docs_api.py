@@ -28,6 +28,7 @@ MODULES = (
     "vecsketch.phases", "vecsketch.optimize",
     "vecsketch.outputs",
     "vecsketch.edges",
+    "vecsketch.trajectory",
     "vecsketch.notebook",
 )  # fmt: skip
 
