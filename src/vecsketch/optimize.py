@@ -190,7 +190,8 @@ def run_sketch_phase(
             if moved:
                 runner.write(f"step {s}: re-anchored {moved} strokes")
                 if trajectory is not None:
-                    trajectory.refit(points, torch.tensor(reanchor.log[-1]["moved"]), optimizer)
+                    log = reanchor.log  # type: ignore[attr-defined]  # a ReanchorPolicy: what it moved
+                    trajectory.refit(points, torch.tensor(log[-1]["moved"]), optimizer)
         for group in optimizer.param_groups:
             group["lr"] = c.lr * (cosine_lr(s, total, c.lr_final) if with_frames else c.lr_final)
         optimizer.zero_grad(set_to_none=True)

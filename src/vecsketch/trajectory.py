@@ -105,7 +105,8 @@ def trajectory_windows(T: int, degree: int, window: int | None = None) -> list[t
     window = require_positive_int("window", window, minimum=2)
     if window < degree + 1:
         raise ValueError(f"window must have at least degree + 1 = {degree + 1} frames, got {window}")
-    out, first = [], 0
+    out: list[tuple[int, int]] = []
+    first = 0
     while first < T - 1:
         last = min(first + window - 1, T - 1)
         if out and last - first < degree:  # too short to pin the polynomial: extend the previous
