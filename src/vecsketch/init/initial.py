@@ -52,6 +52,7 @@ def initial_strokes(
     generator: torch.Generator | None = None,
     anchor: Any = None,
     progress: bool = False,
+    contours: torch.Tensor | None = None,
 ) -> InitialStrokes:
     """The strokes a run starts from (see the module docstring).
 
@@ -68,6 +69,9 @@ def initial_strokes(
         anchor: a :class:`~vecsketch.StrokeAnchor` whose last frame the strokes start from.
         progress: show a progress bar over the stages (sampling, tracking, warm-up, widths)
             and the warm-up's own bar.
+        contours: (T, 1, H, W) contour maps to place ``init="contours"`` strokes on (the run's
+            :class:`~vecsketch.init.Contours` maps, HED's with ``contour_target="hed"``); None:
+            Canny's (:func:`~vecsketch.contours.contour_map`).
     Returns:
         an :class:`InitialStrokes`.
 
@@ -90,7 +94,7 @@ def initial_strokes(
 
     c = config
     kw = dict(masks=masks, generator=generator, temperature=c.temperature, step=c.init_step,
-              kind=c.init, length=c.stroke_length)  # fmt: skip
+              kind=c.init, length=c.stroke_length, contours=contours)  # fmt: skip
     # One bar step per stage: each stage works on all frames at once (batched), so there is no
     # finer step to count without changing the order of the random draws. The warm-up shows
     # its own bar (one step per optimisation step) beneath this one.
