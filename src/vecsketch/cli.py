@@ -49,6 +49,14 @@ DEMO_HELP = (
 
 BUG_REPORT = "this is a bug in vecsketch; please report it with the traceback above"
 
+#: What ``vecsketch sketch VIDEO`` sketches without --max-frames and --fps: this many frames
+#: (fewer than the default --chunk-frames, so one atlas, and on 2 CPU cores a phone clip at
+#: the default --size finishes in under 15 minutes: docs/getting-started.md), at the clip's own
+#: rate lowered until they cover the whole clip, but not below MIN_SKETCH_FPS: at lower rates
+#: the motion between frames outgrows what the optical flow follows.
+DEFAULT_SKETCH_FRAMES = 48
+MIN_SKETCH_FPS = 8.0
+
 
 class CliError(Exception):
     """An error to report as one line."""
@@ -77,6 +85,11 @@ def _nonneg_int(text: str) -> int:
 def _count_or_all(text: str) -> int | None:
     """A positive count, or ``all`` (None: every frame)."""
     return None if text.strip().lower() == "all" else _positive_int(text)
+
+
+def _frames_or_all(text: str) -> int | str:
+    """A positive count, or ``all`` (kept as the word: not giving the option means otherwise)."""
+    return "all" if text.strip().lower() == "all" else _positive_int(text)
 
 
 def _positive_float(text: str) -> float:
@@ -189,9 +202,17 @@ def build_parser() -> argparse.ArgumentParser:
     sk.add_argument("--clip-model", default=d["clip_model"], choices=MODEL_NAMES,
                     help=f"which CLIP tower the weights are (default {default('clip_model')}, "
                     "the paper's)")  # fmt: skip
-    sk.add_argument(
-        "--max-frames", type=_positive_int, metavar="N", help="use the first N frames (paper: 50)"
-    )
+    sk.add_argument("--max-frames", type=_frames_or_all, metavar="N|all",
+                    help="at most N frames: the first N (at --fps, or the clip's own rate); "
+                    "'all': every one (default: a folder's every frame; for a video file "
+                    f"{DEFAULT_SKETCH_FRAMES}, at a rate chosen from its length, said in one "
+                    "line; paper: 50)")  # fmt: skip
+    sk.add_argument("--fps", type=_positive_float, metavar="R",
+                    help="sketch R frames per second of the clip, sampled by the frames' time "
+                    "stamps (also a variable frame rate); the outputs play at R (default for a "
+                    f"video file: its own rate, lowered to cover up to {DEFAULT_SKETCH_FRAMES} "
+                    f"frames' worth of it, but not below {MIN_SKETCH_FPS:g}; a folder: every "
+                    "frame, at 24)")  # fmt: skip
     sk.add_argument("--size", type=_size, default=224, metavar="S|HxW",
                     help="long side, or HxW (default 224, the paper's)")  # fmt: skip
     sk.add_argument("--crop", choices=["mask", "none"],
@@ -505,7 +526,8 @@ def _load_input_clip(args):
     if crop == "mask" and not args.masks:
         raise CliError("--crop mask needs --masks")
     reader = ClipReader(args.input, masks=args.masks, max_frames=getattr(args, "max_frames", None),
-                        size=getattr(args, "size", None), crop=crop)  # fmt: skip
+                        size=getattr(args, "size", None), crop=crop,
+                        sample_fps=getattr(args, "sample_fps", None))  # fmt: skip
     chunk = getattr(args, "chunk_frames", None)
     if chunk is not None and reader.num_frames > chunk:
         return reader
@@ -623,6 +645,7 @@ def cmd_sketch(args) -> int:
     if args.clip_weights and not Path(args.clip_weights).expanduser().exists():
         raise CliError(f"--clip-weights {args.clip_weights}: no such file")
     plan = _check_chunks(args)
+    _choose_frames(args)  # which frames, at what rate: said in one line
     _check_resources(args, out, plan)  # memory and disk, from the clip's headers
     clip = _load_input_clip(args)
     _check_loaded_clip(clip, args)
@@ -666,7 +689,8 @@ def _check_resources(args, out: Path, plan) -> None:
 
     crop = args.crop if args.crop else ("mask" if args.masks else None)
     info = probe_clip(args.input, max_frames=args.max_frames, size=args.size,
-                      crop=None if crop == "none" else crop)  # fmt: skip
+                      crop=None if crop == "none" else crop,
+                      sample_fps=getattr(args, "sample_fps", None))  # fmt: skip
     T = max(info.num_frames, 1)  # 0: the header does not say; checked again as it is read
     held = min(T, args.chunk_frames)
     avail = available_memory()
@@ -689,6 +713,44 @@ def _check_resources(args, out: Path, plan) -> None:
     args.estimated_bytes = need
     earlier = sum(p.stat().st_size for p in _run_outputs(out)) if (args.resume or args.force) else 0
     require_free_space(out, need, reclaimable=earlier)
+
+
+def _choose_frames(args) -> None:
+    """Which frames of the clip to sketch, at what rate: sets ``args.max_frames`` (None: every
+    one) and ``args.sample_fps`` (None: every frame in order, at the clip's own rate) from
+    --max-frames and --fps, and for a video file given neither, the default: at most
+    DEFAULT_SKETCH_FRAMES frames at the clip's rate lowered to cover the whole clip, not below
+    MIN_SKETCH_FPS (a frame folder keeps every frame, as before). For a video file it says
+    what it chose in one line, naming the options that change it."""
+    from vecsketch.video import probe_clip
+
+    given, rate = args.max_frames, args.fps
+    args.max_frames = None if given == "all" else given
+    args.sample_fps = rate
+    if Path(args.input).is_dir():
+        return
+    info = probe_clip(args.input)  # the header's rate, count and upright size
+    source_fps, length = info.source_fps, info.duration
+    if rate is None and given is None:
+        args.max_frames = DEFAULT_SKETCH_FRAMES
+        whole = DEFAULT_SKETCH_FRAMES / length if length > 0 else 0.0
+        # Whole frames per second below the clip's own rate: previews and players keep them.
+        args.sample_fps = source_fps if whole >= source_fps else min(
+            source_fps, max(MIN_SKETCH_FPS, float(math.floor(whole))))  # fmt: skip
+    elif rate is None:
+        return  # --max-frames alone: the first N frames at the clip's own rate, as before
+    elif given is None:
+        args.max_frames = DEFAULT_SKETCH_FRAMES
+    crop = args.crop if args.crop else ("mask" if args.masks else None)
+    kept = probe_clip(args.input, max_frames=args.max_frames, size=args.size,
+                      crop=None if crop == "none" else crop, sample_fps=args.sample_fps)  # fmt: skip
+    n, r = kept.num_frames, args.sample_fps
+    span = (info.num_frames - 1) / source_fps if info.num_frames else 0.0
+    # Whole when the next sample would lie past the last frame.
+    covers = "the whole clip" if n / r > span - 1e-6 else f"its first {n / r:.1f} s"
+    print(f"{Path(args.input).name}: {length:.1f} s at {source_fps:.4g} fps, "
+          f"{info.width}x{info.height} -> sketching {n} frames at {r:.4g} fps ({covers}) at "
+          f"{kept.width}x{kept.height} (--max-frames, --fps, --size to change)")  # fmt: skip
 
 
 def _shown_size(size) -> str:
@@ -847,6 +909,7 @@ def cmd_render(args) -> int:
 def cmd_apply(args) -> int:
     from vecsketch import SketchVideo
     from vecsketch.long_clip import DEFAULT_CHUNK_FRAMES
+    from vecsketch.video import IMAGE_EXTENSIONS, probe_clip
 
     out = _prepare_out(args.out, force=args.force, resumable=False, inputs=_inputs(args))
     video = SketchVideo.load(Path(args.sketch))
@@ -857,6 +920,12 @@ def cmd_apply(args) -> int:
         args.size = (video.height, video.width)
         args.crop = "mask" if args.masks else None
         args.max_frames = video.num_frames
+        # A video sketched at another rate than its own was sampled by time: so is the overlay.
+        args.sample_fps = None
+        if Path(args.input).is_file() and Path(args.input).suffix.lower() not in IMAGE_EXTENSIONS:
+            own = probe_clip(args.input).source_fps
+            if abs(own - video.fps) > 1e-9 * own:
+                args.sample_fps = float(video.fps)
         args.chunk_frames = DEFAULT_CHUNK_FRAMES if long else None
         clip = _load_input_clip(args)
     with contextlib.ExitStack() as stack:

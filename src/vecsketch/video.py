@@ -366,8 +366,14 @@ def _open_video(path: Path) -> tuple[Any, float]:
     if not cap.isOpened():
         raise ValueError(f"cannot open video {path} (OpenCV could not decode it)")
     try:
+        # Phones store portrait clips as landscape frames with a display matrix ("rotate" tag).
+        # OpenCV's FFmpeg backend applies it when asked (and reports the rotated width and
+        # height); asked explicitly here, as builds differ in their default. Where the backend
+        # cannot, _manual_rotation tells the readers to turn the frames themselves: either
+        # way the rotation is applied exactly once.
+        cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1 if _AUTO_ORIENT else 0)
         # Refused before decoding: FFmpeg would allocate whatever the header claims.
-        size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        size = _frame_size(cap)
         _check_pixels("video", path, *size)
         fps = float(cap.get(cv2.CAP_PROP_FPS)) or DEFAULT_FPS  # 0: the header does not say
         if not (math.isfinite(fps) and fps > 0):
@@ -379,6 +385,60 @@ def _open_video(path: Path) -> tuple[Any, float]:
     return cap, fps
 
 
+#: Whether _open_video asks OpenCV to apply the rotation metadata (tests turn it off to check
+#: the readers' own rotation against OpenCV's).
+_AUTO_ORIENT = True
+
+
+def _manual_rotation(cap: Any) -> int:
+    """Degrees clockwise (0, 90, 180 or 270) the readers must still turn ``cap``'s frames by: the
+    rotation its metadata asks for when the backend does not apply it itself, else 0."""
+    cv2 = require_cv2(_OPENCV_FOR)
+    if cap.get(cv2.CAP_PROP_ORIENTATION_AUTO):
+        return 0  # OpenCV turns them (and says so only when it does)
+    meta = cap.get(cv2.CAP_PROP_ORIENTATION_META)  # clockwise degrees to display upright
+    if not math.isfinite(meta):
+        return 0
+    return (round(meta / 90) % 4) * 90
+
+
+def _frame_size(cap: Any) -> tuple[int, int]:
+    """(width, height) of the frames the readers return (after any rotation)."""
+    cv2 = require_cv2(_OPENCV_FOR)
+    w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    return (h, w) if _manual_rotation(cap) in (90, 270) else (w, h)
+
+
+def _to_rgb(bgr: np.ndarray, rotation: int) -> np.ndarray:
+    """A decoded BGR frame as RGB, turned ``rotation`` degrees clockwise."""
+    rgb = require_cv2(_OPENCV_FOR).cvtColor(bgr, require_cv2(_OPENCV_FOR).COLOR_BGR2RGB)
+    if rotation:
+        rgb = np.ascontiguousarray(np.rot90(rgb, -rotation // 90))  # rot90 turns anticlockwise
+    return rgb
+
+
+#: Slack when matching sample times to frame time stamps, in seconds: far below any frame
+#: interval (10 kHz), far above the rounding of a time stamp read back in milliseconds.
+_TIME_SLACK = 1e-4
+
+
+def _sample_indices(times: Sequence[float], rate: float, limit: int | None) -> list[int]:
+    """Which frames a clip sampled at ``rate`` frames per second shows: for k = 0, 1, ... the
+    last frame whose time stamp is at or before ``times[0] + k / rate`` (so a variable frame
+    rate is sampled by time, not by index), while that time lies within the frames' span, at
+    most ``limit`` of them. ``times``: seconds, non-decreasing."""
+    t = np.asarray(times, dtype=np.float64)
+    out: list[int] = []
+    k = 0
+    while limit is None or len(out) < limit:
+        when = t[0] + k / rate
+        if when > t[-1] + _TIME_SLACK:
+            break
+        out.append(int(np.searchsorted(t, when + _TIME_SLACK, side="right")) - 1)
+        k += 1
+    return out
+
+
 def _promised_frames(cap: Any) -> int:
     """The frame count the video's header gives (0 when it does not say)."""
     n = cap.get(require_cv2(_OPENCV_FOR).CAP_PROP_FRAME_COUNT)
@@ -387,12 +447,12 @@ def _promised_frames(cap: Any) -> int:
 
 def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], float, int]:
     """Decode up to ``max_frames`` RGB frames; also count all frames (for mask checks)."""
-    cv2 = require_cv2(_OPENCV_FOR)
     cap, fps = _open_video(path)
     frames: list[np.ndarray] = []
     count = 0
     try:
         promised = _promised_frames(cap)
+        rotation = _manual_rotation(cap)
         with _decoder_log(path):
             while True:
                 ok, bgr = cap.read()
@@ -400,7 +460,7 @@ def _read_video(path: Path, max_frames: int | None) -> tuple[list[np.ndarray], f
                     break
                 count += 1
                 if max_frames is None or len(frames) < max_frames:
-                    frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                    frames.append(_to_rgb(bgr, rotation))
     finally:
         cap.release()
     if not frames:
@@ -547,6 +607,10 @@ class ClipInfo:
       no ``size``, an upper bound: the square's side is at most the frame's longer side).
     - ``fps``: the frame rate :func:`load_clip` gives the clip.
     - ``source``: ``str(source)``.
+    - ``duration``: seconds the whole source lasts, its frame count over its frame rate from
+      the header (a folder's frames are 1/24 s each; 0.0 when the header gives no count).
+    - ``source_fps``: the source's own frame rate (the header's: a variable rate's average;
+      24 for folders).
     """
 
     num_frames: int
@@ -554,6 +618,8 @@ class ClipInfo:
     width: int
     fps: float
     source: str
+    duration: float = 0.0
+    source_fps: float = DEFAULT_FPS
 
     @property
     def nbytes(self) -> int:
@@ -568,13 +634,20 @@ def probe_clip(
     size: int | tuple[int, int] | None = None,
     crop: str | tuple[int, int, int, int] | None = None,
     fps: float | None = None,
+    sample_fps: float | None = None,
 ) -> ClipInfo:
     """The frame count, size and rate of a clip from its headers, nothing decoded.
 
     Arguments as :func:`load_clip`'s (masks are not needed: a crop around them is square).
-    Raises as :func:`load_clip` for a missing or unreadable source.
+    With ``sample_fps`` the count is the frames a sampling at that rate keeps over the
+    header's duration (the reader counts them from the frames' time stamps; a variable rate
+    can differ by a frame). The size is the upright one: a video's rotation metadata is
+    applied, as the readers apply it. Raises as :func:`load_clip` for a missing or
+    unreadable source.
     """
     src, max_frames, fps = _checked_source(source, max_frames, fps)
+    if sample_fps is not None:
+        sample_fps = _require_fps("sample_fps", sample_fps)
     if src.is_dir():
         files = _list_images(src, "frames")
         with _open_image(files[0], "image") as im:
@@ -583,8 +656,7 @@ def probe_clip(
     else:
         cap, clip_fps = _open_video(src)
         try:
-            w = int(cap.get(require_cv2(_OPENCV_FOR).CAP_PROP_FRAME_WIDTH))
-            h = int(cap.get(require_cv2(_OPENCV_FOR).CAP_PROP_FRAME_HEIGHT))
+            w, h = _frame_size(cap)
             total = _promised_frames(cap)
         finally:
             cap.release()
@@ -594,8 +666,12 @@ def probe_clip(
         h = require_positive_int("crop height", crop[2])
         w = require_positive_int("crop width", crop[3])
     hh, ww = _target_size(size, h, w)
-    n = total if max_frames is None else min(total, max_frames)
-    return ClipInfo(n, hh, ww, fps if fps is not None else clip_fps, str(src))
+    n = total
+    if sample_fps is not None and total:  # samples k / rate within the frames' span
+        n = math.floor((total - 1) / clip_fps * sample_fps + _TIME_SLACK) + 1
+    n = n if max_frames is None else min(n, max_frames)
+    rate = fps if fps is not None else sample_fps if sample_fps is not None else clip_fps
+    return ClipInfo(n, hh, ww, rate, str(src), total / clip_fps, clip_fps)
 
 
 def available_memory() -> int | None:
@@ -645,6 +721,7 @@ def load_clip(
     size: int | tuple[int, int] | None = None,
     crop: str | tuple[int, int, int, int] | None = None,
     fps: float | None = None,
+    sample_fps: float | None = None,
 ) -> Clip:
     """Read a clip from a folder of frames or a video file.
 
@@ -661,7 +738,16 @@ def load_clip(
             white (1, 1, 1) everywhere outside the mask. Where the square extends past the frame it
             is padded with white (and background mask). Or (top, left, height, width) in pixels
             for a fixed crop (padded with black where it leaves the frame).
-        fps: frames per second to record; default: the video's own, 24 for folders.
+        fps: frames per second to record; default: the video's own (``sample_fps`` when
+            given), 24 for folders.
+        sample_fps: sample the clip at this many frames per second by the frames' time
+            stamps: frame k is the one shown at ``k / sample_fps`` seconds (a variable frame
+            rate is sampled by time, not by index; a folder's frames are 1/24 s apart), up to
+            ``max_frames`` of them. Only the frames before the last one kept are decoded, and
+            each is resized as it is read. None (default): every frame, in order.
+
+    A video's rotation metadata (a phone's portrait clip: landscape frames and a display
+    matrix) is applied once: the frames come upright, with the upright width and height.
 
     Returns:
         a :class:`Clip`: frames (T, 3, H', W') float32 in [0, 1], masks (T, 1, H', W') bool or None.
@@ -673,6 +759,10 @@ def load_clip(
             matching the frames, ``crop="mask"`` without masks (each message names the file).
     """
     src, max_frames, fps = _checked_source(source, max_frames, fps)
+    if sample_fps is not None:  # by time stamps, a frame at a time: the reader's way
+        with ClipReader(src, masks, max_frames=max_frames, size=size, crop=crop, fps=fps,
+                        sample_fps=sample_fps) as reader:  # fmt: skip
+            return reader.read()
     info = probe_clip(src, max_frames=max_frames, size=size, crop=crop)
     _require_memory(max(info.num_frames, 1), info.height, info.width, "size or max_frames")
 
@@ -733,12 +823,15 @@ def load_clip(
 class ClipReader:
     """A clip on disk, decoded a chunk of frames at a time: memory follows the chunk, not the clip.
 
-    Same arguments and the same preprocessing as :func:`load_clip`: ``reader.read(start, stop)``
-    equals ``load_clip(...).subclip(start, stop)``, frame for frame, without the other frames
-    ever being decoded into memory. Opening the reader checks every input first (a pass over
-    the masks, which are small, and the frames' headers or the video's frames without keeping
-    them), so a bad file fails before any work starts; ``crop="mask"`` takes its square from
-    the union of every kept mask, so every chunk has the same crop.
+    Same arguments (``sample_fps`` too) and the same preprocessing as :func:`load_clip`:
+    ``reader.read(start, stop)`` equals ``load_clip(...).subclip(start, stop)``, frame for
+    frame, without the other frames ever being decoded into memory (each frame is cropped and
+    resized as it is decoded). Opening the reader checks every input first (a pass over the
+    masks, which are small, and the frames' headers or the video's frames without keeping
+    them; with ``sample_fps`` and no masks that pass reads the time stamps up to the last
+    frame kept, not the whole video), so a bad file fails before any work starts;
+    ``crop="mask"`` takes its square from the union of every kept mask, so every chunk has
+    the same crop.
 
     A video file is decoded sequentially: reading on from where the last read stopped costs
     nothing extra; reading an earlier frame reopens the file and skips to it (decoding without
@@ -747,7 +840,7 @@ class ClipReader:
     Attributes:
         num_frames: T, the frames kept (``max_frames`` at most).
         height, width: the size of the frames :meth:`read` returns.
-        fps: the video's frame rate (24 for folders), or the ``fps`` given.
+        fps: the video's frame rate (24 for folders), ``sample_fps``, or the ``fps`` given.
         source: ``str(source)``.
         has_masks: whether masks were given.
         empty_masks: the kept frames whose mask has no foreground pixel (as read, before the
@@ -763,27 +856,42 @@ class ClipReader:
         size: int | tuple[int, int] | None = None,
         crop: str | tuple[int, int, int, int] | None = None,
         fps: float | None = None,
+        sample_fps: float | None = None,
     ) -> None:
-        src = _require_source(source)
-        if max_frames is not None:
-            max_frames = require_positive_int("max_frames", max_frames)
-        if fps is not None:
-            fps = _require_fps("fps", fps)
-        if not src.exists():
-            raise FileNotFoundError(f"clip source not found: {src}")
+        src, max_frames, fps = _checked_source(source, max_frames, fps)
+        if sample_fps is not None:
+            sample_fps = _require_fps("sample_fps", sample_fps)
         self._path = src
         self._cap: Any = None
         self._pos = 0  # the next frame the open capture decodes
+        self._rotation = 0  # what the open capture's frames still need (_manual_rotation)
+        self._last: tuple[int, np.ndarray] | None = None  # the last frame decoded, by index
         self._files: list[Path] | None = None
+        # With sample_fps: the source frame each kept frame is (in order, repeats allowed).
+        self._indices: list[int] | None = None
         if src.is_dir():
             files = _list_images(src, "frames")
             total = len(files)
-            self._files = files[:max_frames] if max_frames else files
-            h, w = self._check_folder(self._files)
+            if sample_fps is not None:  # a folder's frames are 1 / DEFAULT_FPS apart
+                self._indices = _sample_indices(
+                    [i / DEFAULT_FPS for i in range(total)], sample_fps, max_frames
+                )
+                self._files = [files[i] for i in self._indices]
+            else:
+                self._files = files[:max_frames] if max_frames else files
+            h, w = self._check_folder(sorted(set(self._files)))
             clip_fps = DEFAULT_FPS
+        elif sample_fps is not None:
+            # Masks are counted against the whole video: then every frame's time is read.
+            total, h, w, clip_fps, self._indices = self._scan_times(
+                src, sample_fps, max_frames, whole=masks is not None
+            )
         else:
             total, h, w, clip_fps = self._scan_video(src)
-        self.num_frames = total if max_frames is None else min(total, max_frames)
+        if self._indices is not None:
+            self.num_frames = len(self._indices)
+        else:
+            self.num_frames = total if max_frames is None else min(total, max_frames)
         self._masks: list[Path] | None = None
         self.empty_masks: list[int] = []
         union = None
@@ -794,7 +902,10 @@ class ClipReader:
                     f"mask count does not match frame count: {len(mask_files)} masks in {masks} "
                     f"but {total} frames in {src}"
                 )
-            self._masks = mask_files[: self.num_frames]
+            if self._indices is not None:
+                self._masks = [mask_files[i] for i in self._indices]
+            else:
+                self._masks = mask_files[: self.num_frames]
             union = np.zeros((h, w), dtype=bool)
             for i, mp in enumerate(self._masks):  # one at a time: checked, and the crop's union
                 m = self._mask(mp, h, w)
@@ -804,7 +915,7 @@ class ClipReader:
         self._size = (h, w)
         self._prep = _Preprocess(crop, size, h, w, union, masks is not None)
         self.height, self.width = self._prep.hw
-        self.fps = fps if fps is not None else clip_fps
+        self.fps = fps if fps is not None else sample_fps if sample_fps is not None else clip_fps
         self.source = str(src)
         self.has_masks = masks is not None
 
@@ -821,7 +932,7 @@ class ClipReader:
         """Release the video file (a later :meth:`read` opens it again)."""
         if self._cap is not None:
             self._cap.release()
-            self._cap, self._pos = None, 0
+            self._cap, self._pos, self._last = None, 0, None
 
     def read(self, start: int = 0, stop: int | None = None) -> Clip:
         """Frames ``start:stop`` (0 <= start < stop <= T) as a :class:`Clip`: frames
@@ -837,18 +948,23 @@ class ClipReader:
                 f"frames), got start={start}, stop={stop}"
             )
         _require_memory(stop - start, self.height, self.width, "size or chunk of frames")
-        if self._files is not None:
-            images = [self._image(p) for p in self._files[start:stop]]
-        else:
-            images = self._decode(int(start), int(stop))
         prep, masks = self._prep, None
-        if self._masks is None:
-            images = [prep.image(im, None) for im in images]
+        raw = None if self._masks is None else [self._mask(p, *self._size)
+                                                for p in self._masks[start:stop]]  # fmt: skip
+
+        def prepare(j: int, im: np.ndarray) -> np.ndarray:
+            # Cropped and resized as soon as it is decoded: a chunk of 4K frames is never held
+            # at full size (the same pixels as preparing them all at the end).
+            return _resize(prep.image(im, None if raw is None else raw[j]), prep.hw)
+
+        if self._files is not None:
+            images = [prepare(j, self._image(p)) for j, p in enumerate(self._files[start:stop])]
         else:
-            raw = [self._mask(p, *self._size) for p in self._masks[start:stop]]
-            images = [prep.image(im, m) for im, m in zip(images, raw, strict=True)]
+            wanted = range(start, stop) if self._indices is None else self._indices[start:stop]
+            images = self._decode(list(wanted), prepare)
+        if raw is not None:
             masks = [prep.mask(m) for m in raw]
-        frames_t, masks_t = self._prep.tensors(images, masks)
+        frames_t, masks_t = prep.tensors(images, masks)
         return Clip(frames=frames_t, masks=masks_t, fps=self.fps, source=self.source)
 
     # ------------------------------------------------------------------ internals
@@ -874,10 +990,11 @@ class ClipReader:
         count, hw = 0, None
         try:
             promised = _promised_frames(cap)
+            rotation = _manual_rotation(cap)
             with _decoder_log(path):
                 ok, bgr = cap.read()
                 if ok:
-                    count, hw = 1, bgr.shape[:2]
+                    count, hw = 1, _to_rgb(bgr, rotation).shape[:2]
                     while cap.grab():
                         count += 1
         finally:
@@ -886,6 +1003,42 @@ class ClipReader:
             raise ValueError(f"video {path} has no decodable frames")
         _warn_truncated(path, count, promised)
         return count, hw[0], hw[1], fps
+
+    def _scan_times(self, path: Path, rate: float, limit: int | None,
+                    whole: bool) -> tuple[int, int, int, float, list[int]]:  # fmt: skip
+        """The frames a sampling at ``rate`` keeps (at most ``limit``), from the frames' time
+        stamps (decoded, none kept): (frames seen, height, width, the header's fps, indices).
+        Stops after the first frame past the last sample time unless ``whole``."""
+        cv2 = require_cv2(_OPENCV_FOR)
+        cap, fps = _open_video(path)
+        times: list[float] = []
+        hw, ended = None, True
+        try:
+            promised = _promised_frames(cap)
+            rotation = _manual_rotation(cap)
+            with _decoder_log(path):
+                while cap.grab():
+                    times.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+                    if hw is None:
+                        ok, bgr = cap.retrieve()
+                        if not ok:
+                            break
+                        hw = _to_rgb(bgr, rotation).shape[:2]
+                    if not whole and limit is not None and \
+                            times[-1] > times[0] + (limit - 1) / rate + _TIME_SLACK:  # fmt: skip
+                        ended = False
+                        break
+        finally:
+            cap.release()
+        if not times or hw is None:
+            raise ValueError(f"video {path} has no decodable frames")
+        if ended:
+            _warn_truncated(path, len(times), promised)
+        t = np.asarray(times)
+        if not (np.isfinite(t).all() and (np.diff(t) >= 0).all()):
+            # Time stamps the container garbled: the header's rate is all there is to go by.
+            times = [i / fps for i in range(len(times))]
+        return len(times), hw[0], hw[1], fps, _sample_indices(times, rate, limit)
 
     def _image(self, path: Path) -> np.ndarray:
         im = _read_rgb(path)
@@ -906,23 +1059,29 @@ class ClipReader:
         return ValueError(f"video {self._path} ended at frame {self._pos}, but it had "
                           f"{self.num_frames} frames when the reader opened it")  # fmt: skip
 
-    def _decode(self, start: int, stop: int) -> list[np.ndarray]:
-        cv2 = require_cv2(_OPENCV_FOR)
-        if self._cap is None or start < self._pos:
+    def _decode(self, wanted: list[int], prepare: Any) -> list[np.ndarray]:
+        """``prepare(j, frame)`` of the video's frames ``wanted`` (non-decreasing indices;
+        a repeat reuses the frame), decoded in order from where the last read stopped (from
+        the start, when they lie before it). Frames in between are skipped (``grab``)."""
+        last = self._last
+        if self._cap is None or (wanted[0] < self._pos and not (last and last[0] == wanted[0])):
             self.close()
             self._cap, _ = _open_video(self._path)
-        while self._pos < start:  # skip forward without keeping the frames
-            if not self._cap.grab():
-                raise self._ended()
-            self._pos += 1
+            self._rotation = _manual_rotation(self._cap)
         out = []
         with _decoder_log(self._path):
-            while self._pos < stop:
-                ok, bgr = self._cap.read()
-                if not ok:
-                    raise self._ended()
-                out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-                self._pos += 1
+            for j, index in enumerate(wanted):
+                if self._last is None or self._last[0] != index:
+                    while self._pos < index:  # skip forward without keeping the frames
+                        if not self._cap.grab():
+                            raise self._ended()
+                        self._pos += 1
+                    ok, bgr = self._cap.read()
+                    if not ok:
+                        raise self._ended()
+                    self._last = (index, _to_rgb(bgr, self._rotation))
+                    self._pos += 1
+                out.append(prepare(j, self._last[1]))
         return out
 
 
