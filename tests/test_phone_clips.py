@@ -257,6 +257,23 @@ def test_sampling_decodes_only_up_to_the_last_frame_it_keeps(tmp_path, monkeypat
     assert [_index(f) for f in _uint8(frames)] == [int(k * 30 / 8 + 1e-9) for k in range(8)]
 
 
+def test_masks_are_sampled_with_their_frames(tmp_path):
+    path = _encode(tmp_path / "m.mp4", 30, 30.0)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for i in range(30):  # mask i: the first i + 1 pixels of the top row
+        m = np.zeros((H, W), np.uint8)
+        m[0, : i + 1] = 255
+        Image.fromarray(m).save(masks / f"{i:05d}.png")
+    with ClipReader(path, masks, sample_fps=6.0) as reader:  # every fifth frame
+        clip = reader.read()
+    assert [_index(f) for f in _uint8(clip.frames)] == [0, 5, 10, 15, 20, 25]
+    assert clip.masks[:, 0, 0].sum(-1).tolist() == [1, 6, 11, 16, 21, 26]
+    with pytest.raises(ValueError, match="29 masks in .* but 30 frames"):
+        (masks / "00029.png").unlink()
+        ClipReader(path, masks, sample_fps=6.0)
+
+
 def test_sampling_a_folder_keeps_folders_as_they_were(tmp_path):
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -343,10 +360,15 @@ def test_phone_clip_sketched_with_no_options_writes_the_chosen_rate_everywhere(
     assert set(re.findall(r'dur="([^"]+)"', svg)) == {"4.8s"}
     page = (out / "index.html").read_text()
     assert 'data-fps="10.0"' in page and 'data-frames="48"' in page
-    # The input beside it: upright, and the frames the line said (every third, by time).
+    # The input beside it: upright, at the same rate.
     inp = load_clip(out / "input.mp4")
     assert (inp.height, inp.width) == (24, 14) and len(inp) == 48
     assert re.search(r"Video: h264.*, 10 fps", _stream_info(out / "input.mp4"))
+    # apply --input samples the clip as the sketch did: the same input frames, not the first 48.
+    again = tmp_path / "again"
+    assert cli.main(["apply", str(out / "sketch.npz"), "--input", str(path), "--out", str(again),
+                     "--quiet"]) == 0  # fmt: skip
+    assert torch.equal(load_clip(again / "input.mp4").frames, inp.frames)
 
 
 # -- memory: a 60 s 4K clip ----------------------------------------------------------------------

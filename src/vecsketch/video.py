@@ -931,7 +931,8 @@ class ClipReader:
     def close(self) -> None:
         """Release the video file (a later :meth:`read` opens it again)."""
         if self._cap is not None:
-            self._cap.release()
+            with _decoder_log(self._path):  # a damaged stream's last errors come as it stops
+                self._cap.release()
             self._cap, self._pos, self._last = None, 0, None
 
     def read(self, start: int = 0, stop: int | None = None) -> Clip:
@@ -1013,10 +1014,12 @@ class ClipReader:
         cap, fps = _open_video(path)
         times: list[float] = []
         hw, ended = None, True
-        try:
-            promised = _promised_frames(cap)
-            rotation = _manual_rotation(cap)
-            with _decoder_log(path):
+        promised = _promised_frames(cap)
+        rotation = _manual_rotation(cap)
+        # The release inside the capture too: the decoder's threads report a damaged
+        # stream's errors when they stop, as well as when they meet them.
+        with _decoder_log(path):
+            try:
                 while cap.grab():
                     times.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
                     if hw is None:
@@ -1028,8 +1031,8 @@ class ClipReader:
                             times[-1] > times[0] + (limit - 1) / rate + _TIME_SLACK:  # fmt: skip
                         ended = False
                         break
-        finally:
-            cap.release()
+            finally:
+                cap.release()
         if not times or hw is None:
             raise ValueError(f"video {path} has no decodable frames")
         if ended:
