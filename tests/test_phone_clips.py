@@ -413,8 +413,10 @@ def test_a_60_s_4k_phone_clip_stays_under_2_gb(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "sketching 48 frames at 8 fps (its first 6.0 s)" in run.stdout
     assert _peak_mb(run.stdout) < 2048, run.stdout
+    print(f"sketch of a 60 s 4K clip (48 frames, tiny budgets): peak RSS {_peak_mb(run.stdout):.0f} MB")
     # The whole minute sampled (every frame decoded, 48 kept): memory still follows the kept.
     run = subprocess.run([sys.executable, "-c", _MEASURE_READER, str(path)], capture_output=True,
                          text=True, env=env)  # fmt: skip
     assert run.returncode == 0, run.stderr
     assert "frames 48" in run.stdout and _peak_mb(run.stdout) < 2048, run.stdout
+    print(f"48 frames sampled over the whole 60 s 4K clip: peak RSS {_peak_mb(run.stdout):.0f} MB")

@@ -210,9 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     sk.add_argument("--fps", type=_positive_float, metavar="R",
                     help="sketch R frames per second of the clip, sampled by the frames' time "
                     "stamps (also a variable frame rate); the outputs play at R (default for a "
-                    f"video file: its own rate, lowered to cover up to {DEFAULT_SKETCH_FRAMES} "
-                    f"frames' worth of it, but not below {MIN_SKETCH_FPS:g}; a folder: every "
-                    "frame, at 24)")  # fmt: skip
+                    f"video file: its own rate, lowered so that {DEFAULT_SKETCH_FRAMES} frames "
+                    f"cover the clip, but not below {MIN_SKETCH_FPS:g}; a folder: every frame, "
+                    "at 24)")  # fmt: skip
     sk.add_argument("--size", type=_size, default=224, metavar="S|HxW",
                     help="long side, or HxW (default 224, the paper's)")  # fmt: skip
     sk.add_argument("--crop", choices=["mask", "none"],
