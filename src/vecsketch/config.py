@@ -21,7 +21,8 @@ __all__ = ["SketchConfig", "new_stroke_length"]
 
 _DTYPES = ("float32", "float64")
 #: The fields that are True or False (anything else, "no" included, is refused).
-_FLAGS = ("width_rule", "track_init", "visibility", "frame_wise", "mask_targets", "progress")
+_FLAGS = ("width_rule", "track_init", "visibility", "lifetimes", "frame_wise", "mask_targets",
+          "progress")
 
 
 @dataclass
@@ -73,6 +74,20 @@ class SketchConfig:
             ``visibility_threshold`` pixels on average), smoothed over a few frames
             (:func:`~vecsketch.visibility.stroke_visibility`): the widths carry it.
         visibility_threshold: see ``visibility``.
+        lifetimes: strokes with lifetimes (default False: one stroke per index for the whole
+            clip). On the re-anchoring's schedule, a stroke index that draws no contour for
+            ``lifetime_min_frames`` frames in a row retires for those frames and is reborn there
+            on an uncovered contour, tracked along the flow over its new life only
+            (:func:`~vecsketch.init.renew_strokes`); the temporal terms are cut at every break,
+            and the widths are 0 at the frames on either side of it (the old mark fades out,
+            the new one in). Replaces the clip-wide re-anchoring; not in the frame-wise baseline.
+        lifetime_min_frames: see ``lifetimes``.
+        contour_source: the contours that re-anchoring, lifetimes and the visibility read (and
+            the weights-free semantic term's target): ``"frames"`` (each frame's own
+            :func:`~vecsketch.contours.contour_map`) or ``"atlas"`` (the contours of the atlas's
+            foreground texture, taken once and mapped into every frame through the atlas, plus
+            each frame's silhouette: :func:`~vecsketch.atlas.atlas_contour_maps`; temporally
+            consistent by construction). Not in the frame-wise baseline (it has no atlas).
         frame_wise: the per-frame baseline (no atlas, independent init, no temporal terms).
         mask_targets: with masks, compare against frames whitened outside the mask (the paper's
             preprocessing: only the object is sketched).
@@ -117,7 +132,8 @@ class SketchConfig:
     NumPy scalars are stored as Python numbers):
         - ints >= 1: ``num_strokes``, ``checkpoint_every``; ints >= 1 or None:
           ``frames_per_step``, ``frames_per_chunk``, ``atlas_steps``.
-        - ints >= 0: ``steps``, ``refine_steps``, ``warmup_steps``, ``reanchor_every``.
+        - ints >= 0: ``steps``, ``refine_steps``, ``warmup_steps``, ``reanchor_every``; ints
+          >= 2: ``lifetime_min_frames``.
         - ``seed``: an int in [0, 2**63).
         - numbers > 0: ``width``, ``gamma``, ``lr``, ``stroke_length``, ``init_step``,
           ``temperature``, ``max_length_factor``; ``atlas_seconds`` > 0 or None (with
@@ -126,9 +142,10 @@ class SketchConfig:
         - numbers >= 0: ``w_consistency``, ``w_motion``, ``w_region``, ``w_shape``,
           ``region_margin``, ``visibility_threshold``; ``w_semantic`` >= 0 or None.
         - flags, ``True`` or ``False`` only (``"no"``, ``0``, ``2`` are refused): ``width_rule``,
-          ``track_init``, ``visibility``, ``frame_wise``, ``mask_targets``, ``progress``.
+          ``track_init``, ``visibility``, ``lifetimes``, ``frame_wise``, ``mask_targets``,
+          ``progress``.
         - choices: ``width_method`` "paper" | "reference"; ``init`` "contours" | "paper";
-          ``flow_method`` "dis" | "farneback"; ``atlas_preset`` "default" | "nla"; ``dtype``
+          ``flow_method`` "dis" | "farneback"; ``contour_source`` "frames" | "atlas"; ``atlas_preset`` "default" | "nla"; ``dtype``
           "float32" | "float64"; ``clip_model`` one of :data:`vecsketch.clip.MODEL_NAMES`
           ("RN50", "RN101", "ViT-B/32", "ViT-B/16").
         - ``clip_weights``: a path (str or ``os.PathLike``, stored as a str) or None;
@@ -164,6 +181,9 @@ class SketchConfig:
     reanchor_fraction: float = 0.2
     visibility: bool = True
     visibility_threshold: float = 3.0
+    lifetimes: bool = False
+    lifetime_min_frames: int = 6
+    contour_source: str = "frames"
     flow_method: str = "dis"
     frame_wise: bool = False
     mask_targets: bool = True
@@ -186,6 +206,8 @@ class SketchConfig:
             setattr(self, name, require_positive_int(name, getattr(self, name)))
         for name in ("steps", "refine_steps", "warmup_steps", "reanchor_every"):
             setattr(self, name, require_positive_int(name, getattr(self, name), minimum=0))
+        self.lifetime_min_frames = require_positive_int("lifetime_min_frames",
+                                                        self.lifetime_min_frames, minimum=2)
         for name in ("frames_per_step", "frames_per_chunk", "atlas_steps"):
             if getattr(self, name) is not None:
                 setattr(self, name, require_positive_int(name, getattr(self, name)))
@@ -212,6 +234,7 @@ class SketchConfig:
         require_choice("width_method", self.width_method, ("paper", "reference"))
         require_choice("init", self.init, ("contours", "paper"))
         require_choice("flow_method", self.flow_method, ("dis", "farneback"))
+        require_choice("contour_source", self.contour_source, ("frames", "atlas"))
         require_choice("atlas_preset", self.atlas_preset, ("default", "nla"))
         require_choice("dtype", self.dtype, _DTYPES)
         # vecsketch.clip is imported here, not at the top: `import vecsketch` stays light (the

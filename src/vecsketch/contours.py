@@ -9,6 +9,9 @@ sketch with the contours (:class:`vecsketch.losses.EdgeStructureLoss`).
 - :func:`contour_map`: thin contours of images, as a person would draw them (Canny with
   per-image thresholds, plus the masks' silhouette).
 - :func:`silhouette`: the outline of bool masks.
+- :func:`texture_contours_in_frames`: contours drawn once on a texture (an atlas's foreground)
+  carried into every frame through per-pixel texture coordinates, plus the silhouettes
+  (:func:`vecsketch.atlas.atlas_contour_maps` does it for a trained atlas).
 - :func:`distance_to_region`: Euclidean distance in pixels to a region (0 on it).
 - :func:`region_from_alpha`: the object's region from a foreground alpha;
   :func:`object_region`: a clip's region, from its masks or else its atlas.
@@ -39,6 +42,7 @@ __all__ = [
     "object_region",
     "region_from_alpha",
     "silhouette",
+    "texture_contours_in_frames",
 ]
 
 
@@ -178,3 +182,77 @@ def object_region(
         return None
     alpha = torch.stack([atlas.alpha(t) for t in range(num_frames)])
     return region_from_alpha(alpha)
+
+
+def texture_contours_in_frames(
+    texture_contours: torch.Tensor,
+    uv: torch.Tensor,
+    masks: torch.Tensor | None = None,
+    *,
+    max_spread: int = 3,
+) -> torch.Tensor:
+    """Contours drawn once on a texture, seen in every frame: pixel x of frame t is a contour
+    where its texture coordinates ``uv[t, x]`` land on a contour texel.
+
+    A contour texel is spread over the texels one pixel covers there (the pixel's footprint in
+    texels, from the differences of ``uv`` between neighbouring pixels: a shrinking object
+    still gets unbroken lines, up to ``max_spread`` texels each side), then read bilinearly
+    (>= 0.5). With ``masks``, contours are kept on the masks grown by two pixels and the
+    silhouette (:func:`silhouette`) is added, as :func:`contour_map` does. The result is
+    consistent in time by construction: a contour moves exactly as the texture coordinates do.
+
+    Args:
+        texture_contours: (1, 1, R, R) or (R, R) in [0, 1] over [-1, 1]^2 (row = v, texel
+            (i, j) centred at (u, v) = ((j + 0.5) 2 / R - 1, (i + 0.5) 2 / R - 1)).
+        uv: (T, H, W, 2) texture coordinates of every pixel centre of every frame.
+        masks: (T, 1, H, W) bool object masks, or None.
+        max_spread: the widest spread of a contour texel, texels each side (>= 0).
+    Returns:
+        (T, 1, H, W) in {0, 1}, uv's dtype and device.
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.contours import texture_contours_in_frames
+        >>> tex = torch.zeros(8, 8); tex[:, 2] = 1                    # a vertical line at u = -0.375
+        >>> from vecsketch.imaging import pixel_centres
+        >>> xy = pixel_centres(8, 8, dtype=torch.float32)           # (8, 8, 2)
+        >>> uv = torch.stack([xy * 0.25 - 1, (xy + torch.tensor([1.0, 0.0])) * 0.25 - 1])
+        >>> maps = texture_contours_in_frames(tex, uv)               # frame 1: shifted by 1 px
+        >>> maps[0, 0, 0].tolist(), maps[1, 0, 0].tolist()
+        ([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    """
+    tex = require_float("texture_contours", require_tensor("texture_contours", texture_contours))
+    if tex.dim() == 2:
+        tex = tex[None, None]
+    require_shape("texture_contours", tex, (1, 1, None, None), "(1, 1, R, R) or (R, R)")
+    uv = require_float("uv", require_tensor("uv", uv))
+    require_shape("uv", uv, (None, None, None, 2), "(T, H, W, 2)")
+    if isinstance(max_spread, bool) or not isinstance(max_spread, int) or max_spread < 0:
+        raise ValueError(f"max_spread must be an int >= 0, got {describe(max_spread)}")
+    t_count, h, w, _ = uv.shape
+    if masks is not None:
+        require_tensor("masks", masks)
+        if tuple(masks.shape) != (t_count, 1, h, w):
+            raise ValueError(f"masks must have shape {(t_count, 1, h, w)}, got {tuple(masks.shape)}")
+    with torch.no_grad():
+        tex = (tex.detach() > 0.5).to(uv.dtype).to(uv.device)
+        texel = 2.0 / tex.shape[-1]
+        # the texels one pixel spans, across either axis of the frame
+        dx = (uv[:, :, 1:] - uv[:, :, :-1]).norm(dim=-1)
+        dy = (uv[:, 1:] - uv[:, :-1]).norm(dim=-1)
+        dx = torch.cat([dx, dx[:, :, -1:]], 2)
+        dy = torch.cat([dy, dy[:, -1:]], 1)
+        spread = (torch.maximum(dx, dy) / texel * 0.5 - 0.5).ceil().clamp(0, max_spread).long()
+        grid = uv.detach()
+        out = torch.zeros(t_count, h, w, dtype=torch.bool, device=uv.device)
+        for r in spread.unique().tolist():
+            level = F.max_pool2d(tex, 2 * r + 1, stride=1, padding=r) if r else tex
+            seen = F.grid_sample(level.expand(t_count, -1, -1, -1), grid, mode="bilinear",
+                                 padding_mode="zeros", align_corners=False)[:, 0] >= 0.5  # fmt: skip
+            out |= seen & (spread == r)
+        out = out[:, None]
+        if masks is not None:
+            m = masks.bool().to(uv.device)
+            grown = F.max_pool2d(m.to(torch.float32), 5, stride=1, padding=2) > 0
+            out = (out & grown) | silhouette(m)
+    return out.to(uv.dtype)

@@ -67,6 +67,22 @@ class SketchVideo:
     motion: Any = field(default=None, repr=False, compare=False)
     base_widths: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
+    @property
+    def same_life(self) -> torch.Tensor:
+        """(T, N) bool: True where stroke n of frame t is the mark of frame t - 1 (row 0 True).
+
+        Strokes with lifetimes (``SketchConfig.lifetimes``) break where one mark of an index ends
+        and another begins; the breaks are kept in ``meta["breaks"]`` as ``[frame, stroke]``
+        pairs (so :meth:`save` and :meth:`load` keep them, with the zero widths at the breaks).
+        All True for a video without breaks.
+        """
+        T, N = self.points.shape[:2]
+        same = torch.ones(T, N, dtype=torch.bool)
+        for t, n in self.meta.get("breaks", ()):
+            if 0 < int(t) < T and 0 <= int(n) < N:  # a cut or subset of a video may keep them
+                same[int(t), int(n)] = False
+        return same
+
     def __post_init__(self) -> None:
         require_tensor("points", self.points)
         require_float("points", self.points)

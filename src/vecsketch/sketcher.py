@@ -61,7 +61,7 @@ from vecsketch.motion import clip_motion
 from vecsketch.optimize import SketchStep, StepInfo, run_sketch_phase
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.video import Clip
-from vecsketch.visibility import stroke_visibility
+from vecsketch.visibility import life_breaks, stroke_visibility
 
 __all__ = ["SketchConfig", "VideoSketcher", "StepInfo", "StrokeAnchor", "clip_motion"]
 
@@ -189,9 +189,10 @@ class VideoSketcher:
         (:func:`~vecsketch.losses.terms.semantic_weight`)."""
         return _semantic_weight(self.config, self.semantic_loss())
 
-    def loss_terms(self, clip: Clip, atlas=None, motion=None, anchor=None) -> dict:
+    def loss_terms(self, clip: Clip, atlas=None, motion=None, anchor=None, *, same_life=None) -> dict:
         """name -> (loss, weight) of every term of this run (:func:`~vecsketch.losses.terms.loss_terms`
-        with this sketcher's semantic, consistency and extra losses)."""
+        with this sketcher's semantic, consistency and extra losses; ``same_life``: the (T, N)
+        bool lives of strokes with lifetimes, which the temporal terms honour)."""
         c = self.config
         wants_semantic = c.w_semantic is None or c.w_semantic > 0
         return loss_terms(c, height=clip.height, width=clip.width, num_frames=len(clip),
@@ -199,7 +200,7 @@ class VideoSketcher:
                           atlas=atlas, motion=motion,
                           region=object_region(clip.masks, atlas, len(clip)),
                           consistency=self._consistency, extra=self.extra_losses,
-                          anchor=anchor)  # fmt: skip
+                          anchor=anchor, same_life=same_life)  # fmt: skip
 
     def train_atlas(self, clip: Clip, checkpoint_dir: Path | None = None, resume: bool = False):
         """The clip's atlas as the config describes it (:func:`~vecsketch.atlas.fit_atlas`),
@@ -272,13 +273,14 @@ class VideoSketcher:
                                        generator=torch.Generator(device=run.device).manual_seed(c.seed),
                                        progress=c.progress and run.lead)  # fmt: skip
                 run.new_state(_broadcast_strokes(init, run.group))
-        terms = self.loss_terms(clip, atlas, motion, anchor)
+        reanchors = motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
+        lives = run.lives(reanchors and c.lifetimes)
+        terms = self.loss_terms(clip, atlas, motion, anchor, same_life=lives)
         frame_terms, point_terms = route_terms(terms, available=run.available(atlas, motion))
         points, widths, colors, opt = run.begin(terms)
         targets = _targets(clip, c.mask_targets)
-        reanchors = motion is not None and anchor is None and c.reanchor_every > 0 and c.reanchor_fraction > 0
-        contours = Contours.of(targets, clip.masks) if reanchors or c.visibility else None
-        reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group) if reanchors else None
+        contours = _contours(c, targets, clip.masks, atlas) if reanchors or c.visibility else None
+        reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group, lives) if reanchors else None
         step = SketchStep(combined(frame_terms), combined(point_terms), targets, widths, colors,
                           c.frames_per_step, c.frames_per_chunk, clip.masks, run.group, atlas, motion)  # fmt: skip
         # Each phase continues from its own count of finished steps, so a resumed run may also
@@ -294,7 +296,9 @@ class VideoSketcher:
         shown = widths
         if c.visibility:
             shown = widths * stroke_visibility(points.detach(), contours.distance,
-                                               threshold=c.visibility_threshold)  # fmt: skip
+                                               threshold=c.visibility_threshold, same_life=lives)  # fmt: skip
+        elif lives is not None:
+            shown = widths.masked_fill(life_breaks(lives), 0.0)
         timings["total_seconds"] = time.perf_counter() - t_start
         video = run.result(points, shown, widths, colors, atlas, motion, reanchor, timings)
         self._last = weakref.ref(video)
@@ -374,6 +378,19 @@ class _Run:
     state: dict | None = None
     generator: torch.Generator | None = None
     history: list | None = None
+    same_life: torch.Tensor | None = None
+
+    def lives(self, wanted: bool) -> torch.Tensor | None:
+        """Strokes with lifetimes: the run's (T, N) bool mask of lives (all one life in a fresh
+        run, the checkpoint's on resume), on the run's device; None when not wanted."""
+        if not wanted:
+            return None
+        T, N = self.clip.frames.shape[0], self.config.num_strokes
+        saved = self.state.get("same_life")
+        mask = saved if saved is not None else torch.ones(T, N, dtype=torch.bool)
+        self.same_life = mask.to(self.device).clone()
+        self.state["same_life"] = self.same_life.cpu().clone()
+        return self.same_life
 
     @property
     def lead(self) -> bool:
@@ -447,6 +464,8 @@ class _Run:
         return points, widths, colors, opt
 
     def save(self) -> None:
+        if self.same_life is not None:  # the lives so far, with the points of the same step
+            self.state["same_life"] = self.same_life.cpu().clone()
         if self.lead and self.path is not None:
             save_checkpoint(self.path, self.state)
 
@@ -462,6 +481,10 @@ class _Run:
         meta = dict(config=c.to_dict(), history=self.history, timings=timings, source=clip.source,
                     losses=state["losses"], reanchored=[] if reanchor is None else reanchor.log,
                     semantic=state["losses"].get("semantic", {}).get("loss"))  # fmt: skip
+        if self.same_life is not None:  # JSON: [frame, stroke] of every break (SketchVideo.same_life)
+            breaks = (~self.same_life[1:]).nonzero().cpu()
+            breaks[:, 0] += 1
+            meta["breaks"] = breaks.tolist()
         return SketchVideo(points.detach().cpu(), shown.cpu(), colors.cpu(), clip.height,
                            clip.width, float(clip.fps), meta, atlas=atlas, motion=motion,
                            base_widths=widths.detach().cpu())  # fmt: skip
@@ -493,6 +516,17 @@ def _timed(timings: dict, key: str):
     t0 = time.perf_counter()
     yield
     timings[key] = time.perf_counter() - t0
+
+
+def _contours(c: SketchConfig, targets: torch.Tensor, masks, atlas) -> Contours:
+    """The contours re-anchoring and the visibility read: the targets' own, or with
+    ``contour_source="atlas"`` the atlas texture's mapped into every frame."""
+    if c.contour_source == "atlas" and atlas is not None:
+        from vecsketch.atlas import atlas_contour_maps
+
+        maps = atlas_contour_maps(atlas, masks).to(targets.device, targets.dtype)
+        return Contours.from_maps(maps)
+    return Contours.of(targets, masks)
 
 
 def _needs_motion(c: SketchConfig, clip: Clip) -> bool:

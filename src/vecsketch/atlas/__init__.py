@@ -13,7 +13,7 @@ from vecsketch.atlas.alpha import AlphaNetwork
 from vecsketch.atlas.color import AtlasColor
 from vecsketch.atlas.config import AtlasConfig
 from vecsketch.atlas.encoding import GridEncoding, PositionalEncoding
-from vecsketch.atlas.export import atlas_coverage, atlas_texture, export_atlas
+from vecsketch.atlas.export import atlas_contour_maps, atlas_coverage, atlas_texture, export_atlas
 from vecsketch.atlas.mapping import AtlasMapping
 from vecsketch.atlas.metrics import (
     DEFAULT_PAIRS,
@@ -37,6 +37,7 @@ __all__ = [
     "LayeredAtlas",
     "PairError",
     "PositionalEncoding",
+    "atlas_contour_maps",
     "atlas_coverage",
     "atlas_texture",
     "correspondence_error",

@@ -19,6 +19,7 @@ previous version of each file, never a shortened one.
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -66,6 +67,63 @@ def atlas_coverage(
     c = cover.view(1, 1, resolution, resolution).float()
     c = torch.nn.functional.max_pool2d(c, 3, 1, 1)
     return c[0] > 0
+
+
+@torch.no_grad()
+def atlas_contour_maps(
+    atlas: LayeredAtlas,
+    masks: torch.Tensor | None = None,
+    *,
+    resolution: int | None = None,
+) -> torch.Tensor:
+    """Contour maps of every frame that agree over time by construction: the contours of the
+    foreground texture, taken once, mapped into each frame through the atlas, plus each frame's
+    silhouette (:func:`~vecsketch.contours.texture_contours_in_frames`).
+
+    The texture (:func:`atlas_texture`) gets :func:`~vecsketch.contours.contour_map` within the
+    texels some foreground pixel of the clip lands on (:func:`atlas_coverage`; the outline of
+    that region is not a contour); pixel x of frame t is on a contour where ``M_f(x, t)`` lands
+    on one.
+
+    Args:
+        atlas: a trained :class:`~vecsketch.atlas.LayeredAtlas` (anything with
+            ``map_foreground``, ``atlas_color``, ``alpha``, ``height``, ``width``,
+            ``num_frames``).
+        masks: (T, 1, H, W) bool object masks (the silhouettes, and where contours are kept);
+            None: the atlas's alpha > 0.5.
+        resolution: texels per side of the texture; None: one texel per pixel of the mapping's
+            initial scale (the frame's longer side / ``uv_scale``).
+    Returns:
+        (T, 1, H, W) in {0, 1}, the atlas's dtype and device.
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.atlas import AtlasConfig, LayeredAtlas, atlas_contour_maps
+        >>> atlas = LayeredAtlas(AtlasConfig.from_preset("default"), 24, 24, 3).eval()
+        >>> masks = torch.zeros(3, 1, 24, 24, dtype=torch.bool); masks[:, :, 6:18, 6:18] = True
+        >>> maps = atlas_contour_maps(atlas, masks)
+        >>> tuple(maps.shape), bool(maps[:, 0, 6, 6:18].all())      # the silhouette is there
+        ((3, 1, 24, 24), True)
+    """
+    from vecsketch.contours import contour_map, silhouette, texture_contours_in_frames
+
+    p = next(atlas.parameters())
+    T, H, W = atlas.num_frames, atlas.height, atlas.width
+    if masks is None:
+        masks = torch.stack([atlas.alpha(t) for t in range(T)]) > 0.5
+    if tuple(masks.shape) != (T, 1, H, W):
+        raise ValueError(f"masks must have shape {(T, 1, H, W)}, got {tuple(masks.shape)}")
+    if resolution is None:
+        scale = getattr(getattr(atlas, "norm", None), "uv_scale", 0.8)
+        resolution = max(int(math.ceil(max(H, W) / scale)), 8)
+    if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 8:
+        raise ValueError(f"resolution must be an int >= 8, got {resolution!r}")
+    tex = atlas_texture(atlas, "foreground", resolution)
+    used = atlas_coverage(atlas, resolution)
+    inner = contour_map(tex[None], used[None]).bool() & ~silhouette(used[None])
+    xy = pixel_centres(H, W, dtype=p.dtype, device=p.device)
+    uv = torch.stack([atlas.map_foreground(xy, t) for t in range(T)])
+    return texture_contours_in_frames(inner.to(p.dtype), uv, masks.to(p.device))
 
 
 def _checker(res: int, dtype, device) -> torch.Tensor:

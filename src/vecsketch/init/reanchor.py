@@ -18,6 +18,16 @@ With ``T`` frames, contour maps ``C_t``, their distance fields ``D_t`` and the s
   ink): a frame drawn with probability proportional to its uncovered contour pixels, then one
   of them uniformly, both from the caller's generator; a straight stroke along the contour's
   tangent there (the neighbourhood it will draw is then taken off the uncovered set).
+
+Strokes with lifetimes (:func:`renew_strokes`, ``SketchConfig.lifetimes``) do the same within
+the clip instead of across it: where stroke n draws no contour (mean distance above
+``threshold``) for at least ``min_frames`` frames in a row, frames a..b, those frames become a
+new life of the index - a straight stroke on an uncovered contour of one of them, tracked along
+the motion over a..b only - and the run's ``same_life`` (T, N) bool mask records the breaks
+(False at a and at b + 1): the temporal terms are cut there and the visibility hides the index
+at both frames of each break (:func:`~vecsketch.visibility.stroke_visibility`). The frames
+outside a..b keep their marks, so a contour that appears in the middle of the clip gets strokes
+from marks whose contours have gone, and the number of strokes drawn per frame stays about N.
 """
 
 from __future__ import annotations
@@ -37,6 +47,8 @@ __all__ = [
     "stroke_usefulness",
     "uncovered_contours",
     "reanchor_strokes",
+    "RenewResult",
+    "renew_strokes",
     "Contours",
     "ReanchorPolicy",
 ]
@@ -168,6 +180,147 @@ def reanchor_strokes(
 
 
 @dataclass
+class RenewResult:
+    """What :func:`renew_strokes` did: the new points, the new ``same_life`` mask and the lives
+    it began, ``lives`` (K, 4) int64 rows ``(stroke, first frame, last frame, birth frame)``."""
+
+    points: torch.Tensor  # (T, N, 4, 2)
+    same_life: torch.Tensor  # (T, N) bool
+    lives: torch.Tensor  # (K, 4) int64
+
+
+def idle_runs(drawn: torch.Tensor, min_frames: int) -> list[tuple[int, int, int]]:
+    """``(stroke, first, last)`` of every run of at least ``min_frames`` frames in a row in
+    which a stroke draws nothing (``drawn`` (T, N) bool False), longest first (then by stroke
+    and frame, so that the order is deterministic)."""
+    runs = []
+    idle = (~drawn).cpu()
+    t_count = idle.shape[0]
+    for n in idle.any(0).nonzero().flatten().tolist():
+        col = idle[:, n].tolist()
+        t = 0
+        while t < t_count:
+            if not col[t]:
+                t += 1
+                continue
+            e = t
+            while e + 1 < t_count and col[e + 1]:
+                e += 1
+            if e - t + 1 >= min_frames:
+                runs.append((n, t, e))
+            t = e + 1
+    return sorted(runs, key=lambda r: (r[1] - r[2], r[0], r[1]))
+
+
+def renew_strokes(
+    points: torch.Tensor,
+    *,
+    same_life: torch.Tensor | None,
+    contours: torch.Tensor,
+    distance: torch.Tensor,
+    ink: torch.Tensor,
+    motion: object,
+    length: float,
+    threshold: float = 3.0,
+    min_frames: int = 6,
+    max_fraction: float = 0.25,
+    radius: float = 3.0,
+    generator: torch.Generator | None = None,
+) -> RenewResult:
+    """Give strokes a new life where they draw no contour for a while (module docstring).
+
+    Args:
+        points: (T, N, 4, 2) control points, pixels.
+        same_life: (T, N) bool, True where stroke n of frame t is the mark of frame t - 1, or
+            None (one life per stroke).
+        contours: (T, 1, H, W) contour maps in {0, 1}; distance: (T, 1, H, W) their distance
+            fields; ink: (T, 1, H, W) the current sketch's ink.
+        motion: the clip's :class:`~vecsketch.motion.Motion` (a new life follows it from its
+            birth frame).
+        length: new strokes' length in pixels.
+        threshold: a stroke whose mean distance to the contours is above this (pixels) in a
+            frame draws nothing there.
+        min_frames: the shortest run of such frames that becomes a new life (>= 1).
+        max_fraction: at most this share of N new lives per call, rounded up (the longest
+            runs first).
+        radius: ink within this distance covers a contour pixel.
+        generator: a CPU ``torch.Generator`` for the birth frames and pixels.
+    Returns:
+        a :class:`RenewResult` (new tensors; the inputs are not modified). A run with no
+        uncovered contour in any of its frames keeps its mark.
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.init.reanchor import renew_strokes
+        >>> from vecsketch.motion import Motion
+        >>> T, H, W = 8, 32, 32
+        >>> contours = torch.zeros(T, 1, H, W); contours[:, 0, 16, 4:28] = 1   # one line
+        >>> from vecsketch.contours import distance_to_region
+        >>> distance = distance_to_region(contours > 0.5)
+        >>> zero, ok = torch.zeros(T - 1, 2, H, W), torch.ones(T - 1, 1, H, W, dtype=torch.bool)
+        >>> still = Motion(zero, ok, zero, ok)         # nothing moves
+        >>> points = torch.tensor([[4.0, 4], [8, 4], [12, 4], [16, 4]]).expand(T, 1, 4, 2).clone()
+        >>> points[:4, 0, :, 1] = 16.5                 # on the line for 4 frames, then off it
+        >>> res = renew_strokes(points, same_life=None, contours=contours, distance=distance,
+        ...                     ink=torch.zeros(T, 1, H, W), motion=still,
+        ...                     length=8.0, min_frames=3, generator=torch.Generator().manual_seed(0))
+        >>> res.lives[:, :3].tolist(), res.same_life[:, 0].tolist()
+        ([[0, 4, 7]], [True, True, True, True, False, True, True, True])
+        >>> bool((res.points[4:, 0, :, 1] - 16.5).abs().max() < 1.0)    # reborn on the line
+        True
+    """
+    from vecsketch.init.strokes import contour_tangents, tangent_strokes
+    from vecsketch.init.tracking import track_strokes
+    from vecsketch.visibility import contour_distance
+
+    points = require_float("points", require_tensor("points", points))
+    require_shape("points", points, (None, None, 4, 2), "(T, N, 4, 2)")
+    t_count, n = points.shape[:2]
+    if same_life is None:
+        same_life = torch.ones(t_count, n, dtype=torch.bool, device=points.device)
+    require_shape("same_life", same_life, (t_count, n), f"({t_count}, {n})")
+    if not (0.0 <= max_fraction <= 1.0):
+        raise ValueError(f"max_fraction must be in [0, 1], got {max_fraction!r}")
+    if isinstance(min_frames, bool) or not isinstance(min_frames, int) or min_frames < 1:
+        raise ValueError(f"min_frames must be an int >= 1, got {describe(min_frames)}")
+    if not (isinstance(length, (int, float)) and math.isfinite(length) and length > 0):
+        raise ValueError(f"length must be a positive number of pixels, got {describe(length)}")
+    out = points.detach().clone()
+    same = same_life.detach().clone()
+    lives: list[list[int]] = []
+    runs = idle_runs(contour_distance(points, distance) <= threshold, min_frames)
+    runs = runs[: math.ceil(max_fraction * n)]
+    todo = uncovered_contours(contours, ink, radius=radius).cpu() if runs else None
+    h, w = contours.shape[-2:]
+    r = max(int(length / 2), 1)
+    for stroke, a, b in runs:
+        per_frame = todo[a : b + 1].flatten(1).sum(1).to(torch.float64)
+        if float(per_frame.sum()) == 0:
+            continue  # nowhere to draw in these frames: the old mark stays (hidden)
+        t = a + int(torch.multinomial(per_frame, 1, generator=generator))
+        pix = todo[t, 0].flatten().nonzero().flatten()
+        k = int(pix[torch.randint(0, pix.numel(), (1,), generator=generator)])
+        xy = torch.tensor([[(k % w) + 0.5, (k // w) + 0.5]], dtype=points.dtype, device=points.device)
+        frame = torch.tensor([t], dtype=torch.long, device=points.device)
+        new = tangent_strokes(xy, contour_tangents(contours.to(points.device), frame, xy), length)
+        tracked, _ = track_strokes(new, frame, motion)  # a chain from t: frames a..b are its own
+        out[a : b + 1, stroke] = tracked[a : b + 1, 0].to(out.dtype)
+        same[a + 1 : b + 1, stroke] = True  # one life over a..b
+        if a > 0:
+            same[a, stroke] = False
+        if b + 1 < t_count:
+            same[b + 1, stroke] = False
+        lives.append([stroke, a, b, t])
+        # what this life will draw needs no other: clear around it in each of its frames
+        centre = tracked[a : b + 1, 0].mean(1).cpu()
+        for i, (cx, cy) in enumerate(centre.tolist()):
+            x0, y0 = int(math.floor(cx)), int(math.floor(cy))
+            todo[a + i, 0, max(y0 - r, 0) : max(y0 + r + 1, 0), max(x0 - r, 0) : max(x0 + r + 1, 0)] = False
+    rows = torch.tensor(lives, dtype=torch.long).reshape(-1, 4)
+    return RenewResult(out, same, rows)
+
+
+@dataclass
 class Contours:
     """The targets' contour maps and their distance fields, computed once per run (the
     re-anchoring and the visibility fade read them).
@@ -196,6 +349,20 @@ class Contours:
         maps = contour_map(targets, masks)
         return cls(maps, distance_to_region(maps > 0.5).to(targets.device))
 
+    @classmethod
+    def from_maps(cls, maps: torch.Tensor) -> Contours:
+        """Contour maps (T, 1, H, W) in {0, 1} made elsewhere (e.g.
+        :func:`~vecsketch.atlas.atlas_contour_maps`) with their distance fields.
+
+        Example:
+            >>> import torch
+            >>> from vecsketch.init.reanchor import Contours
+            >>> maps = torch.zeros(1, 1, 8, 8); maps[0, 0, 4] = 1
+            >>> Contours.from_maps(maps).distance[0, 0, :, 0].tolist()
+            [3.5, 2.5, 1.5, 0.5, 0.0, 0.5, 1.5, 2.5]
+        """
+        return cls(maps, distance_to_region(maps > 0.5).to(maps.device))
+
 
 class ReanchorPolicy:
     """When and how a run re-anchors its strokes: every ``reanchor_every`` main steps until
@@ -209,10 +376,14 @@ class ReanchorPolicy:
         motion: the clip's :class:`~vecsketch.motion.Motion` (new strokes are tracked along it).
         widths: (T, N) widths to render the ink with; colors: (N, 4) RGBA.
         process_group: distributed, every process continues from rank 0's choice.
+        same_life: with ``config.lifetimes``, the run's (T, N) bool mask of lives (the one its
+            temporal terms hold): instead of moving whole strokes, runs of idle frames get new
+            lives (:func:`renew_strokes`) and the mask is updated in place.
 
     Calling it, ``policy(points, optimizer, step, total, generator)``, moves the strokes in
     place when it is due, clears their Adam moments and returns how many moved;
-    ``policy.log`` lists every move (``{"step": s, "moved": [indices]}``).
+    ``policy.log`` lists every move (``{"step": s, "moved": [indices]}``; with lifetimes also
+    ``"lives": [[stroke, first, last, birth frame], ...]``).
 
     Example:
         >>> from vecsketch import SketchConfig
@@ -221,8 +392,12 @@ class ReanchorPolicy:
         True
     """
 
-    def __init__(self, config, contours: Contours, motion, widths, colors, process_group=None):
+    def __init__(self, config, contours: Contours, motion, widths, colors, process_group=None,
+                 same_life: torch.Tensor | None = None):  # fmt: skip
         self.config, self.group = config, process_group
+        self.same_life = same_life
+        if getattr(config, "lifetimes", False) and same_life is None:
+            raise ValueError("a ReanchorPolicy with config.lifetimes needs the run's same_life mask")
         self.motion, self.widths, self.colors = motion, widths, colors
         self.contours = contours
         self.size = contours.maps.shape[-2:]
@@ -246,6 +421,8 @@ class ReanchorPolicy:
         with torch.no_grad():
             drawn = render_strokes(points.detach(), self.widths,
                                    self.colors.expand(points.shape[0], -1, -1), height=h, width=w)
+            if getattr(c, "lifetimes", False):
+                return self._renew(points, opt, step, g, ink(drawn))
             res = reanchor_strokes(points.detach(), contours=self.contours.maps,
                                    distance=self.contours.distance, ink=ink(drawn),
                                    motion=self.motion, length=new_stroke_length(c, h, w),
@@ -266,3 +443,37 @@ class ReanchorPolicy:
                         buf[:, idx] = 0
         self.log.append(dict(step=step, moved=res.replaced.tolist()))
         return int(res.replaced.numel())
+
+    def _renew(self, points, opt, step: int, g: torch.Generator, drawn_ink) -> int:
+        """The lifetimes variant of a call: new lives for runs of idle frames (in place)."""
+        from vecsketch.config import new_stroke_length
+
+        c, (h, w) = self.config, self.size
+        res = renew_strokes(points.detach(), same_life=self.same_life, contours=self.contours.maps,
+                            distance=self.contours.distance, ink=drawn_ink, motion=self.motion,
+                            length=new_stroke_length(c, h, w), threshold=c.visibility_threshold,
+                            min_frames=c.lifetime_min_frames, max_fraction=c.reanchor_fraction,
+                            generator=g)  # fmt: skip
+        new, same, lives = res.points, res.same_life, res.lives
+        if self.group is not None:  # every process continues from rank 0's choice
+            from vecsketch.distributed import broadcast_tensors
+
+            new, same = new.contiguous().clone(), same.to(torch.uint8).contiguous().clone()
+            broadcast_tensors([new], self.group)
+            broadcast_tensors([same], self.group)
+            same = same.bool()
+            # rank 0's lives: the moments to clear follow from where the mask changed
+            lives = None
+        changed = (same != self.same_life.to(same.device)) | (new != points).any(-1).any(-1)
+        points.copy_(new)
+        self.same_life.copy_(same.to(self.same_life.device))
+        # a new life starts afresh: no momentum from the mark it replaces
+        for key in ("exp_avg", "exp_avg_sq"):
+            buf = opt.state.get(points, {}).get(key)
+            if buf is not None:
+                buf[changed.to(buf.device)] = 0
+        rows = lives.tolist() if lives is not None else []
+        moved = sorted({r[0] for r in rows}) if lives is not None else \
+            changed.any(0).nonzero().flatten().tolist()
+        self.log.append(dict(step=step, moved=moved, lives=rows))
+        return len(moved)

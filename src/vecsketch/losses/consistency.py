@@ -20,6 +20,11 @@ With ``M_t = mapping(., t)`` and ``p_{n,k}^t`` control point k of stroke n in fr
   sampled source stroke of frame ``f_n``; the targets ``M_{f_n}(p_n)`` are computed once, without
   gradient.
 
+Strokes with lifetimes (``SketchConfig.lifetimes``): a stroke index may end one mark and begin
+another within the clip. ``same_life`` (T, N) bool says, for every frame t >= 1, whether stroke
+n of frame t is the same mark as in frame t - 1; the pair (t - 1, t) of a stroke counts only
+where it is (row 0 is not read). None (default) is one life per index, today's loss exactly.
+
 ``reduction="sum"`` (default, the paper's and reference's) keeps published weights meaningful;
 ``"mean"`` divides by the number of terms (control points x frame pairs, per direction), so the
 weight no longer depends on the number of frames and strokes.
@@ -41,7 +46,7 @@ from vecsketch._checks import (
 )
 from vecsketch.losses.base import LossContext, SketchLoss, _check_points, _check_reduction
 
-__all__ = ["ConsistencyLoss", "WarmupLoss", "map_points"]
+__all__ = ["ConsistencyLoss", "WarmupLoss", "map_points", "pair_mask"]
 
 Mapping = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -71,6 +76,37 @@ def map_points(mapping: Mapping, xy: torch.Tensor, t: torch.Tensor) -> torch.Ten
     return uv
 
 
+def check_same_life(same_life: object) -> torch.Tensor | None:
+    """A (T, N) bool ``same_life`` mask (module docstring) or None, else a ValueError/TypeError."""
+    if same_life is None:
+        return None
+    m = require_tensor("same_life", same_life)
+    if m.dtype != torch.bool or m.dim() != 2:
+        raise ValueError(f"same_life must be a (T, N) bool tensor, got {describe(m)}")
+    return m
+
+
+def pair_mask(same_life: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Which neighbour pairs (t, t + 1) of each stroke are one mark: (T - 1, N) in points' dtype
+    and device, 1 where ``same_life[t + 1, n]`` (module docstring), else 0.
+
+    Args:
+        same_life: (T, N) bool.
+        points: (T, N, 4, 2) the points the pairs are of.
+
+    Example:
+        >>> import torch
+        >>> from vecsketch.losses.consistency import pair_mask
+        >>> same = torch.ones(3, 2, dtype=torch.bool); same[2, 1] = False   # stroke 1 breaks at 2
+        >>> pair_mask(same, torch.zeros(3, 2, 4, 2)).tolist()
+        [[1.0, 1.0], [1.0, 0.0]]
+    """
+    if tuple(same_life.shape) != tuple(points.shape[:2]):
+        raise ValueError(f"same_life must have shape {tuple(points.shape[:2])} (T, N of the "
+                         f"points), got {tuple(same_life.shape)}")  # fmt: skip
+    return same_life[1:].to(device=points.device, dtype=points.dtype)
+
+
 class ConsistencyLoss(SketchLoss):
     """L1 atlas distance of each control point between neighbouring frames.
 
@@ -83,6 +119,9 @@ class ConsistencyLoss(SketchLoss):
         reduction: ``"sum"`` (paper) or ``"mean"`` (over (T - 1) * N * 4 point pairs; the value
             is then the mean L1 per pair whatever ``both_directions``).
         both_directions: count each pair from both ends (paper, reference): doubles the sum.
+        same_life: (T, N) bool or None (module docstring): pairs across a stroke's break are
+            left out (``"mean"`` then averages over the pairs kept). Held by reference: a run
+            that breaks strokes updates it in place.
     """
 
     requires = ("points",)
@@ -90,12 +129,18 @@ class ConsistencyLoss(SketchLoss):
     mapping: Mapping  # held by reference (__dict__), not a submodule
 
     def __init__(
-        self, mapping: Mapping, *, reduction: str = "sum", both_directions: bool = True
+        self,
+        mapping: Mapping,
+        *,
+        reduction: str = "sum",
+        both_directions: bool = True,
+        same_life: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.__dict__["mapping"] = _check_mapping(mapping)  # by reference, not a submodule
         self.reduction = _check_reduction(reduction)
         self.both_directions = bool(both_directions)
+        self.same_life = check_same_life(same_life)
 
     def compute(self, ctx: LossContext) -> torch.Tensor:
         points = _check_points(ctx.points)
@@ -105,6 +150,11 @@ class ConsistencyLoss(SketchLoss):
         t = torch.arange(t_count, device=points.device).view(t_count, 1, 1)
         uv = map_points(self.mapping, points, t)
         d = (uv[1:] - uv[:-1]).abs().sum(dim=-1)  # (T - 1, N, 4)
+        if self.same_life is not None:
+            keep = pair_mask(self.same_life, points)  # (T - 1, N)
+            d = d * keep[..., None]
+            if self.reduction == "mean":
+                return d.sum() / (4.0 * keep.sum()).clamp(min=1.0)
         if self.reduction == "mean":
             return d.mean()
         return d.sum() * (2.0 if self.both_directions else 1.0)

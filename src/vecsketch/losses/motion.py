@@ -41,6 +41,7 @@ import torch
 from vecsketch._checks import describe
 from vecsketch.flow import FlowField, sample_bilinear
 from vecsketch.losses.base import LossContext, SketchLoss, _check_points, _check_reduction
+from vecsketch.losses.consistency import check_same_life, pair_mask
 from vecsketch.motion import Motion, motion_from_flow
 
 __all__ = ["MotionConsistencyLoss"]
@@ -63,6 +64,10 @@ class MotionConsistencyLoss(SketchLoss):
             ``"mean"`` (per valid-weighted point pair and direction).
         both_directions: add the backward term (default); False keeps the forward one only.
         epsilon: the Charbonnier scale in pixels (0: plain L1).
+        same_life: (T, N) bool or None: a stroke's pair (t - 1, t) counts only where
+            ``same_life[t, n]`` (strokes with lifetimes: the term is cut at a break; see
+            :mod:`vecsketch.losses.consistency`). Held by reference (updated in place by a run
+            that breaks strokes). None: every pair, today's loss exactly.
 
     The fields are moved to the points' device and dtype on first use and kept there.
     """
@@ -77,8 +82,10 @@ class MotionConsistencyLoss(SketchLoss):
         reduction: str = "sum",
         both_directions: bool = True,
         epsilon: float = 0.5,
+        same_life: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
+        self.same_life = check_same_life(same_life)
         if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not epsilon >= 0:
             raise ValueError(f"epsilon must be a number of pixels >= 0, got {epsilon!r}")
         self.epsilon = float(epsilon)
@@ -124,12 +131,18 @@ class MotionConsistencyLoss(SketchLoss):
         with torch.no_grad():
             target = src + sample_bilinear(fwd, src)
             weight = _validity(fwd_ok, src)
+            keep = None
+            if self.same_life is not None:  # (T - 1, N) -> one per control point
+                keep = pair_mask(self.same_life, points).repeat_interleave(4, dim=1)
+                weight = weight * keep
         d = (self._rho(dst - target) * weight).sum()
         count = weight.sum()
         if self.both_directions:
             with torch.no_grad():
                 target_b = dst + sample_bilinear(bwd, dst)
                 weight_b = _validity(bwd_ok, dst)
+                if keep is not None:
+                    weight_b = weight_b * keep
             d = d + (self._rho(src - target_b) * weight_b).sum()
             count = count + weight_b.sum()
         if self.reduction == "mean":

@@ -191,6 +191,7 @@ def loss_terms(
     consistency: SketchLoss | None = None,
     extra: Mapping[str, tuple[SketchLoss, float]] | None = None,
     anchor: Any = None,
+    same_life: torch.Tensor | None = None,
 ) -> Terms:
     """name -> (loss, weight) of every term of ``config`` with a non-zero weight.
 
@@ -206,6 +207,9 @@ def loss_terms(
         extra: more terms, name -> (loss, weight); weight 0 leaves a term out.
         anchor: a :class:`~vecsketch.StrokeAnchor` (the :class:`AnchorLoss` that holds its
             frames), or None.
+        same_life: (T, N) bool, strokes with lifetimes: the consistency and flow-chain terms
+            leave out the pairs across a stroke's break (held by reference, so a run that
+            breaks strokes updates them in place); None: one life per stroke.
 
     Example:
         >>> from vecsketch import SketchConfig
@@ -232,9 +236,10 @@ def loss_terms(
         if consistency is not None:
             terms["consistency"] = (consistency, c.w_consistency)
         elif atlas is not None:
-            terms["consistency"] = (ConsistencyLoss(atlas.map_foreground), c.w_consistency)
+            terms["consistency"] = (ConsistencyLoss(atlas.map_foreground, same_life=same_life),
+                                    c.w_consistency)  # fmt: skip
     if not c.frame_wise and c.w_motion > 0 and motion is not None and num_frames > 1:
-        terms["motion"] = (MotionConsistencyLoss(motion), c.w_motion)
+        terms["motion"] = (MotionConsistencyLoss(motion, same_life=same_life), c.w_motion)
     if c.w_region > 0 and region is not None:
         terms["region"] = (ObjectRegionLoss(region, margin=c.region_margin), c.w_region)
     if c.w_shape > 0:
