@@ -141,8 +141,9 @@ def test_life_breaks_marks_the_last_frame_of_one_life_and_the_first_of_the_next(
 def _squares(T=12, H=40, W=40, switch=6):
     """Square A (frames before ``switch``) and square B (from it on), as masks and contours."""
     masks = torch.zeros(T, 1, H, W, dtype=torch.bool)
-    masks[:switch, :, 6:18, 6:18] = True
-    masks[switch:, :, 22:34, 22:34] = True
+    a, b, c, d = (round(f * H) for f in (0.15, 0.45, 0.55, 0.85))  # 6, 18, 22, 34 at 40 px
+    masks[:switch, :, a:b, a:b] = True
+    masks[switch:, :, c:d, c:d] = True
     return masks, silhouette(masks).to(torch.float64)
 
 
@@ -226,10 +227,10 @@ class _StillAtlas(nn.Module):
     """Nothing moves: a pixel's atlas position is the pixel (scaled to [-1, 1])."""
 
     def map_foreground(self, xy, t):
-        return xy / 20.0 - 1.0
+        return xy / 32.0 - 1.0
 
 
-def _square_clip(T=12, size=40, switch=6):
+def _square_clip(T=12, size=64, switch=6):
     masks, _ = _squares(T, size, size, switch)
     frames = torch.ones(T, 3, size, size)
     frames[masks.expand(-1, 3, -1, -1)] = 0.35
@@ -245,9 +246,10 @@ def _visible(video):
 @pytest.fixture(scope="module")
 def square_runs():
     clip = _square_clip()
-    cfg = SketchConfig(num_strokes=8, steps=24, frames_per_step=4, reanchor_every=6,
+    # 6 strokes of 6.4 px: together about what one square's outline needs
+    cfg = SketchConfig(num_strokes=6, steps=24, frames_per_step=4, reanchor_every=6,
                        reanchor_until=1.0, reanchor_fraction=1.0, lifetime_min_frames=4,
-                       stroke_length=0.15, atlas_steps=10, progress=False)  # fmt: skip
+                       stroke_length=0.1, atlas_steps=10, progress=False)  # fmt: skip
     on = VideoSketcher(cfg.replace(lifetimes=True)).fit(clip, atlas=_StillAtlas())
     off = VideoSketcher(cfg).fit(clip, atlas=_StillAtlas())
     return clip, on, off
@@ -275,8 +277,10 @@ def test_strokes_are_reborn_where_a_new_contour_appears(square_runs):
 
 def test_lifetimes_survive_save_and_load(square_runs, tmp_path):
     _, on, _ = square_runs
-    back = SketchVideo.load(on.save(tmp_path / "v.vsk"))
-    assert torch.equal(back.widths, on.widths) and torch.equal(back.same_life, on.same_life)
+    for name in ("v.npz", "v.json"):
+        back = SketchVideo.load(on.save(tmp_path / name))
+        assert torch.equal(back.widths, on.widths) and torch.equal(back.same_life, on.same_life)
+    assert not bool(back.same_life.all())
 
 
 # ------------------------------------------------------------------ exports

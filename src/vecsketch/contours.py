@@ -194,10 +194,10 @@ def texture_contours_in_frames(
     """Contours drawn once on a texture, seen in every frame: pixel x of frame t is a contour
     where its texture coordinates ``uv[t, x]`` land on a contour texel.
 
-    A contour texel is spread over the texels one pixel covers there (the pixel's footprint in
-    texels, from the differences of ``uv`` between neighbouring pixels: a shrinking object
-    still gets unbroken lines, up to ``max_spread`` texels each side), then read bilinearly
-    (>= 0.5). With ``masks``, contours are kept on the masks grown by two pixels and the
+    The texture map is read bilinearly (>= 0.5 where a pixel spans a texel or less); where a
+    pixel spans more texels (from the differences of ``uv`` between neighbouring pixels: the
+    object shrank) the threshold is lowered and the lines spread over up to ``max_spread``
+    texels each side, so that they stay unbroken and about one pixel wide. With ``masks``, contours are kept on the masks grown by two pixels and the
     silhouette (:func:`silhouette`) is added, as :func:`contour_map` does. The result is
     consistent in time by construction: a contour moves exactly as the texture coordinates do.
 
@@ -242,14 +242,21 @@ def texture_contours_in_frames(
         dy = (uv[:, 1:] - uv[:, :-1]).norm(dim=-1)
         dx = torch.cat([dx, dx[:, :, -1:]], 2)
         dy = torch.cat([dy, dy[:, -1:]], 1)
-        spread = (torch.maximum(dx, dy) / texel * 0.5 - 0.5).ceil().clamp(0, max_spread).long()
+        # A pixel spanning rho texels reads a 1-texel line at an offset of up to rho / 2 texels
+        # from its centre: bilinearly, 1 - rho / 2 or more. Lower the threshold to that (not
+        # below 0.25) and beyond, spread the line by r texels each side (value >= 1 - (rho / 2
+        # - r)): an unbroken line of about one pixel at any scale. (A footprint of one texel,
+        # give or take rounding, needs neither.)
+        rho = torch.maximum(dx, dy) / texel
+        spread = (rho * 0.5 - 0.75 - 1e-6).ceil().clamp(0, max_spread).long()
+        level_of = (1.0 - (rho * 0.5 - spread)).clamp(0.25, 0.5)
         grid = uv.detach()
         out = torch.zeros(t_count, h, w, dtype=torch.bool, device=uv.device)
         for r in spread.unique().tolist():
             level = F.max_pool2d(tex, 2 * r + 1, stride=1, padding=r) if r else tex
-            seen = F.grid_sample(level.expand(t_count, -1, -1, -1), grid, mode="bilinear",
-                                 padding_mode="zeros", align_corners=False)[:, 0] >= 0.5  # fmt: skip
-            out |= seen & (spread == r)
+            value = F.grid_sample(level.expand(t_count, -1, -1, -1), grid, mode="bilinear",
+                                  padding_mode="zeros", align_corners=False)[:, 0]  # fmt: skip
+            out |= (value >= level_of - 1e-6) & (spread == r)
         out = out[:, None]
         if masks is not None:
             m = masks.bool().to(uv.device)

@@ -49,6 +49,7 @@ from vecsketch.init.initial import InitialStrokes, initial_strokes
 from vecsketch.init.reanchor import Contours, ReanchorPolicy
 from vecsketch.interrupt import InterruptFlag
 from vecsketch.losses.base import SketchLoss
+from vecsketch.losses.structure import EdgeStructureLoss
 from vecsketch.losses.terms import (
     RESERVED_TERMS,
     check_requires,
@@ -279,7 +280,10 @@ class VideoSketcher:
         frame_terms, point_terms = route_terms(terms, available=run.available(atlas, motion))
         points, widths, colors, opt = run.begin(terms)
         targets = _targets(clip, c.mask_targets)
-        contours = _contours(c, targets, clip.masks, atlas) if reanchors or c.visibility else None
+        steady = c.contour_source == "atlas" and atlas is not None
+        contours = _contours(c, targets, clip.masks, atlas) if reanchors or c.visibility or steady else None
+        if steady and isinstance(terms.get("semantic", (None,))[0], EdgeStructureLoss):
+            terms["semantic"][0].target_maps = contours.maps  # the one target, mapped to every frame
         reanchor = ReanchorPolicy(c, contours, motion, widths, colors, run.group, lives) if reanchors else None
         step = SketchStep(combined(frame_terms), combined(point_terms), targets, widths, colors,
                           c.frames_per_step, c.frames_per_chunk, clip.masks, run.group, atlas, motion)  # fmt: skip

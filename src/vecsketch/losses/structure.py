@@ -65,6 +65,10 @@ class EdgeStructureLoss(SketchLoss):
         target: ``"contours"`` (default: :func:`contour_map`, thin lines where a person would
             draw, the silhouette included) or ``"gradient"`` (:func:`edge_map`: every
             gradient, fur and texture included, as strokes of grey).
+
+    Setting ``loss.target_maps`` to (T, 1, H, W) maps of the whole clip makes them the target
+    of image b instead, ``target_maps[frames[b]]`` (``frames`` given): the sketcher does so with
+    ``SketchConfig(contour_source="atlas")``.
     """
 
     requires = ("rendered", "targets")
@@ -98,6 +102,7 @@ class EdgeStructureLoss(SketchLoss):
         if target not in ("contours", "gradient"):
             raise ValueError(f"target must be 'contours' or 'gradient', got {target!r}")
         self.target = target
+        self.target_maps: torch.Tensor | None = None
 
     def target_map(self, targets: torch.Tensor, masks: torch.Tensor | None = None) -> torch.Tensor:
         """What the sketch's ink should look like: (B, 1, H, W) in [0, 1], no gradient."""
@@ -121,7 +126,12 @@ class EdgeStructureLoss(SketchLoss):
                 f"{tuple(masks.shape)}"
             )
         with torch.no_grad():
-            tgt = self.pyramid(self.target_map(targets.to(rendered.dtype), masks))
+            fixed = getattr(self, "target_maps", None)
+            if fixed is not None and ctx.frames is not None:
+                # contours made once for the whole clip (SketchConfig.contour_source="atlas")
+                tgt = self.pyramid(fixed[ctx.frames.to(fixed.device)].to(rendered))
+            else:
+                tgt = self.pyramid(self.target_map(targets.to(rendered.dtype), masks))
         ink = self.pyramid(ink_map(rendered))
         total = rendered.new_zeros(())
         # The pyramid can stop early on small images: zip drops the unused weights.
