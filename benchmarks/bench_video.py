@@ -229,7 +229,8 @@ def run_clip(name: str, args) -> dict:
     rows, videos, timings = [], [], {}
     atlas = trained_atlas(name, clip, cfg, args.atlas_cache, args.quick, timings)
     paper = SketchConfig.paper(**{k: getattr(cfg, k) for k in ("num_strokes", "steps", "progress")})
-    methods = [("ours", cfg), ("frame-wise", cfg.replace(frame_wise=True))]
+    # --set changes "ours" only: the frame-wise baseline and the paper's row stay as they are
+    methods = [("ours", cfg.replace(**dict(args.set or ()))), ("frame-wise", cfg.replace(frame_wise=True))]
     if not args.no_paper:
         methods.append(("paper", paper))
     for method, method_cfg in methods:
@@ -270,7 +271,8 @@ def run_clip(name: str, args) -> dict:
         contact_sheet(clip, videos[:2], path)
         print(f"  6. read the contact sheet by eye (the object in every row): {path}")
     return dict(clip=name, frames=clip.num_frames, size=[clip.height, clip.width],
-                settings=cfg.to_dict(), rows=rows, timings=timings, targets=checks,
+                settings=cfg.to_dict(), ours_settings=dict(args.set or ()), rows=rows,
+                timings=timings, targets=checks,
                 flow_floor=floor.mean, flow_floor_per_pair=floor.per_pair.tolist(),
                 hed=hed is not None,
                 all_met=all(v["met"] is not False for v in checks.values()))  # fmt: skip
@@ -348,6 +350,19 @@ def _clean(obj):
     return obj
 
 
+def _setting(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of ``--set``: VALUE as JSON (true, 3, 0.5, null), else the string."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--set wants KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except ValueError:
+        return key, value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clips", nargs="*", default=list(CLIPS))
@@ -365,6 +380,9 @@ def main() -> None:
                     "target 7 compares our end-to-end time per clip with it")
     ap.add_argument("--save", help="folder to save the sketch videos in")
     ap.add_argument("--json", help="write the results as JSON")
+    ap.add_argument("--set", action="append", type=_setting, metavar="KEY=VALUE",
+                    help="a SketchConfig field for ours (repeatable; VALUE read as JSON, else a "
+                    "string), e.g. --set lifetimes=true --set contour_source=atlas")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", message="no CLIP weights")

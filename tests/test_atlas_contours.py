@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from affine_atlas import AffineAtlas
-from vecsketch.contours import contour_map, distance_to_region, silhouette, texture_contours_in_frames
+from vecsketch.contours import (
+    contour_map,
+    distance_to_region,
+    silhouette,
+    texture_contours_in_frames,
+)
 from vecsketch.data import synthetic_clip
 from vecsketch.imaging import pixel_centres
 
