@@ -12,7 +12,9 @@ from vecsketch.init.initial import InitialStrokes, initial_strokes, new_stroke_l
 from vecsketch.init.reanchor import (
     Contours,
     ReanchorPolicy,
+    RenewResult,
     reanchor_strokes,
+    renew_strokes,
     stroke_usefulness,
     uncovered_contours,
 )
@@ -48,6 +50,8 @@ __all__ = [
     "framewise_init",
     "track_strokes",
     "reanchor_strokes",
+    "renew_strokes",
+    "RenewResult",
     "ReanchorPolicy",
     "Contours",
     "initial_strokes",
