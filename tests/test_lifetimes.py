@@ -55,7 +55,7 @@ def test_consistency_leaves_out_exactly_the_pairs_across_a_break(reduction):
     # the default is today's loss, and an all-True mask equals it
     ones = torch.ones(5, 3, dtype=torch.bool)
     plain = ConsistencyLoss(identity, reduction=reduction)(p)
-    assert float(ConsistencyLoss(identity, reduction=reduction, same_life=ones)(p)) == float(plain)
+    assert float(ConsistencyLoss(identity, reduction=reduction, same_life=ones)(p).detach()) == float(plain.detach())
 
 
 def test_consistency_gives_no_gradient_across_the_break():
@@ -91,7 +91,7 @@ def test_flow_chain_leaves_out_exactly_the_pairs_across_a_break(epsilon):
     assert float(got.detach()) == pytest.approx(want, rel=1e-10)
     plain = MotionConsistencyLoss(motion, epsilon=epsilon)(p)
     ones = torch.ones(T, N, dtype=torch.bool)
-    assert float(MotionConsistencyLoss(motion, epsilon=epsilon, same_life=ones)(p)) == float(plain)
+    assert float(MotionConsistencyLoss(motion, epsilon=epsilon, same_life=ones)(p).detach()) == float(plain.detach())
 
 
 def test_same_life_is_checked():
@@ -243,15 +243,18 @@ def _visible(video):
     return (w > 0.3 * w.max(1, keepdim=True).values.clamp(min=1e-9)).sum(1)
 
 
+def _square_config(**kw):
+    # 6 strokes of 6.4 px: together about what one square's outline needs
+    return SketchConfig(num_strokes=6, steps=24, frames_per_step=4, reanchor_every=6,
+                        reanchor_until=1.0, reanchor_fraction=1.0, lifetime_min_frames=4,
+                        stroke_length=0.1, atlas_steps=10, progress=False, **kw)  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def square_runs():
     clip = _square_clip()
-    # 6 strokes of 6.4 px: together about what one square's outline needs
-    cfg = SketchConfig(num_strokes=6, steps=24, frames_per_step=4, reanchor_every=6,
-                       reanchor_until=1.0, reanchor_fraction=1.0, lifetime_min_frames=4,
-                       stroke_length=0.1, atlas_steps=10, progress=False)  # fmt: skip
-    on = VideoSketcher(cfg.replace(lifetimes=True)).fit(clip, atlas=_StillAtlas())
-    off = VideoSketcher(cfg).fit(clip, atlas=_StillAtlas())
+    on = VideoSketcher(_square_config(lifetimes=True)).fit(clip, atlas=_StillAtlas())
+    off = VideoSketcher(_square_config()).fit(clip, atlas=_StillAtlas())
     return clip, on, off
 
 
@@ -281,6 +284,22 @@ def test_lifetimes_survive_save_and_load(square_runs, tmp_path):
         back = SketchVideo.load(on.save(tmp_path / name))
         assert torch.equal(back.widths, on.widths) and torch.equal(back.same_life, on.same_life)
     assert not bool(back.same_life.all())
+
+
+def test_an_interrupted_run_with_lifetimes_resumes_to_the_same_sketch(square_runs, tmp_path):
+    clip, on, _ = square_runs
+    cfg = _square_config(lifetimes=True)
+
+    def interrupt(info):
+        if info.phase == "main" and info.step == 8:  # after the first renewal (step 6)
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        VideoSketcher(cfg).fit(clip, atlas=_StillAtlas(), checkpoint_dir=tmp_path, callback=interrupt)
+    resumed = VideoSketcher(cfg).fit(clip, atlas=_StillAtlas(), checkpoint_dir=tmp_path, resume=True)
+    torch.testing.assert_close(resumed.points, on.points, atol=0, rtol=0)
+    torch.testing.assert_close(resumed.widths, on.widths, atol=0, rtol=0)
+    assert resumed.meta["breaks"] == on.meta["breaks"]
 
 
 # ------------------------------------------------------------------ exports
