@@ -78,7 +78,9 @@ class EdgeStructureLoss(SketchLoss):
 
     Attributes:
         target_maps: (T, 1, H, W) precomputed target maps of a clip's frames, indexed by the
-            context's ``frames`` (None: computed from ``targets`` on every call).
+            context's ``frames`` (None: computed from ``targets`` on every call): HED's with
+            ``SketchConfig(contour_target="hed")``, the atlas texture's contours with
+            ``SketchConfig(contour_source="atlas")``.
     """
 
     requires = ("rendered", "targets")
