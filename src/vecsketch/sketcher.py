@@ -410,6 +410,7 @@ class _Run:
         if not wanted:
             return None
         T, N = self.clip.frames.shape[0], self.config.num_strokes
+        assert self.state is not None  # new_state() or the checkpoint set it before the terms
         saved = self.state.get("same_life")
         mask = saved if saved is not None else torch.ones(T, N, dtype=torch.bool)
         self.same_life = mask.to(self.device).clone()
@@ -496,6 +497,7 @@ class _Run:
         c = self.config
         traj = BernsteinTrajectory.fit(points.detach(), degree=c.trajectory_degree,
                                        window=c.trajectory_window)  # fmt: skip
+        assert self.state is not None  # begin() runs after new_state() or the checkpoint
         saved = self.state.get("coeffs")
         if saved is not None:
             if tuple(saved.shape) != tuple(traj.coeffs.shape):
@@ -507,6 +509,7 @@ class _Run:
 
     def save(self) -> None:
         if self.same_life is not None:  # the lives so far, with the points of the same step
+            assert self.state is not None  # lives() ran, so the state exists
             self.state["same_life"] = self.same_life.cpu().clone()
         if self.lead and self.path is not None:
             save_checkpoint(self.path, self.state)

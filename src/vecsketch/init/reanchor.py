@@ -294,6 +294,7 @@ def renew_strokes(
     h, w = contours.shape[-2:]
     r = max(int(length / 2), 1)
     for stroke, a, b in runs:
+        assert todo is not None  # made above whenever there are runs
         per_frame = todo[a : b + 1].flatten(1).sum(1).to(torch.float64)
         if float(per_frame.sum()) == 0:
             continue  # nowhere to draw in these frames: the old mark stays (hidden)
@@ -483,7 +484,9 @@ class ReanchorPolicy:
                             length=new_stroke_length(c, h, w), threshold=c.visibility_threshold,
                             min_frames=c.lifetime_min_frames, max_fraction=c.reanchor_fraction,
                             generator=g)  # fmt: skip
-        new, same, lives = res.points, res.same_life, res.lives
+        assert self.same_life is not None  # _renew runs only with lifetimes
+        new, same = res.points, res.same_life
+        lives: torch.Tensor | None = res.lives
         if self.group is not None:  # every process continues from rank 0's choice
             from vecsketch.distributed import broadcast_tensors
 
