@@ -125,6 +125,7 @@ def _full_disk_run(argv, out: Path, capsys) -> None:
     _assert_complete_or_absent(out)
 
 
+@pytest.mark.slow  # every write of a run made to fail in turn: about a minute (the default suite stays under 15 minutes)
 def test_a_full_disk_at_any_write_is_one_line_and_leaves_whole_files(frames_dir, tmp_path,
                                                                         monkeypatch, capsys):  # fmt: skip
     ref = tmp_path / "ref"

@@ -132,6 +132,7 @@ def test_bad_long_clip_options_are_one_line(clip_dirs, tmp_path, capsys, extra, 
     assert not (tmp_path / "out" / "checkpoints").exists()  # refused before any training
 
 
+@pytest.mark.slow  # two CLI runs of a chunked clip (the default suite stays under 15 minutes)
 def test_sigterm_in_chunk_2_then_resume_gives_the_uninterrupted_result(clip_dirs, whole, tmp_path):
     out = tmp_path / "out"
     command = [sys.executable, "-m", "vecsketch", *_sketch(clip_dirs, out), "--quiet"]

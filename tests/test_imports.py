@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import vecsketch
 
 SRC = Path(vecsketch.__file__).resolve().parent.parent
@@ -189,6 +191,7 @@ sys.exit(1 if failed else 0)
 """
 
 
+@pytest.mark.slow  # one interpreter per module: about a minute (the default suite stays under 15 minutes)
 def test_every_module_imports_first_in_a_clean_interpreter():
     names = sorted(set(_modules()) - NOT_IMPORTABLE)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")]))

@@ -319,6 +319,7 @@ def _dist_worker(rank: int, store: str, out: str, ckdir: str) -> None:
         end_process_group()
 
 
+@pytest.mark.slow  # two processes and a process group (the default suite stays under 15 minutes)
 def test_two_processes_sketch_the_chunks_as_one(tmp_path):
     args = (str(tmp_path / "store"), str(tmp_path / "run"), str(tmp_path / "ck"))
     run_spawned(_dist_worker, [(r, *args) for r in range(2)])

@@ -121,8 +121,12 @@ def test_export_lottie_rejects_what_is_not_a_video(tmp_path):
         E.export_lottie({"points": 1}, tmp_path / "x.json")
     with pytest.raises(TypeError, match="indent"):
         E.export_lottie(moving_video(T=2), tmp_path / "x.json", indent="2")
+    with pytest.raises(ValueError, match="fps must be a finite number"):
+        moving_video(T=2, fps=float("inf"))  # refused when the video is made
+    video = moving_video(T=2)
+    video.fps = float("inf")  # set afterwards: the exporter checks again
     with pytest.raises(ValueError, match="fps must be finite"):
-        E.export_lottie(moving_video(T=2, fps=float("inf")), tmp_path / "x.json")
+        E.export_lottie(video, tmp_path / "x.json")
     assert not (tmp_path / "x.json").exists()
 
 
