@@ -478,7 +478,8 @@ def as_motion(
 
 
 def clip_motion(
-    clip: Clip, method: str = "dis", *, device=None, dtype=None, progress: bool = False
+    clip: Clip, method: str = "dis", *, device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None, progress: bool = False
 ) -> Motion:
     """The motion of a clip: forward-backward checked optical flow between neighbouring frames
     (:func:`~vecsketch.flow.compute_flow`, cached on disk), extended from the masks

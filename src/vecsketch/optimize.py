@@ -22,13 +22,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from vecsketch.losses.base import LossContext
 from vecsketch.phases import PhaseRunner, cosine_lr
 from vecsketch.raster import render_strokes
+
+if TYPE_CHECKING:
+    from vecsketch.trajectory import BernsteinTrajectory
 
 __all__ = ["StepInfo", "SketchStep", "run_sketch_phase", "snapshot"]
 
@@ -115,7 +118,8 @@ class SketchStep:
         return dict(res.terms, total=res.total), seconds
 
 
-def snapshot(state: dict, phase: str, done: int, points, opt, g, history, trajectory=None) -> None:
+def snapshot(state: dict, phase: str, done: int, points: torch.Tensor, opt: torch.optim.Optimizer,
+             g: torch.Generator, history: list, trajectory: BernsteinTrajectory | None = None) -> None:
     """Record a finished step in the run's ``state`` (copies: a later interruption cannot
     corrupt them): the phase's count of finished steps, the points, Adam's state, the
     generator and the loss history (and a :class:`~vecsketch.trajectory.BernsteinTrajectory`'s

@@ -57,7 +57,7 @@ from vecsketch.losses.terms import (
     route_terms,
 )
 from vecsketch.losses.terms import semantic_weight as _semantic_weight
-from vecsketch.motion import clip_motion
+from vecsketch.motion import Motion, clip_motion
 from vecsketch.optimize import SketchStep, StepInfo, run_sketch_phase
 from vecsketch.sketch_video import SketchVideo
 from vecsketch.trajectory import BernsteinTrajectory
@@ -193,8 +193,9 @@ class VideoSketcher:
         (:func:`~vecsketch.losses.terms.semantic_weight`)."""
         return _semantic_weight(self.config, self.semantic_loss())
 
-    def loss_terms(self, clip: Clip, atlas=None, motion=None, anchor=None, contours=None, *,
-                   same_life=None) -> dict:
+    def loss_terms(self, clip: Clip, atlas: LayeredAtlas | None = None, motion: Motion | None = None,
+                   anchor: StrokeAnchor | None = None, contours: Contours | None = None, *,
+                   same_life: torch.Tensor | None = None) -> dict:
         """name -> (loss, weight) of every term of this run (:func:`~vecsketch.losses.terms.loss_terms`
         with this sketcher's semantic, consistency and extra losses). With the run's
         :class:`~vecsketch.init.Contours` (HED's, or the atlas texture's with
@@ -218,7 +219,7 @@ class VideoSketcher:
                           consistency=self._consistency, extra=self.extra_losses,
                           anchor=anchor, same_life=same_life)  # fmt: skip
 
-    def train_atlas(self, clip: Clip, checkpoint_dir: Path | None = None, resume: bool = False):
+    def train_atlas(self, clip: Clip, checkpoint_dir: Path | None = None, resume: bool = False) -> LayeredAtlas:
         """The clip's atlas as the config describes it (:func:`~vecsketch.atlas.fit_atlas`),
         cached as ``checkpoint_dir/atlas.pt``; frozen, in eval mode."""
         c = self.config
@@ -233,7 +234,7 @@ class VideoSketcher:
             atlas.save(checkpoint_dir / "atlas.pt")
         return frozen(atlas)
 
-    def motion_of(self, clip: Clip):
+    def motion_of(self, clip: Clip) -> Motion:
         """The clip's motion on the config's device and dtype (:func:`clip_motion`)."""
         c = self.config
         return clip_motion(clip, c.flow_method, device=c.device, dtype=getattr(torch, c.dtype),
@@ -359,17 +360,17 @@ class VideoSketcher:
         return None if self._last is None else self._last()
 
     @property
-    def atlas(self):
+    def atlas(self) -> LayeredAtlas | None:
         last = self._deprecated("atlas", "video.atlas")
         return None if last is None else last.atlas
 
     @property
-    def motion(self):
+    def motion(self) -> Motion | None:
         last = self._deprecated("motion", "video.motion")
         return None if last is None else last.motion
 
     @property
-    def widths(self):
+    def widths(self) -> torch.Tensor | None:
         last = self._deprecated("widths", "video.base_widths")
         return None if last is None else last.base_widths
 

@@ -285,7 +285,8 @@ class BernsteinTrajectory:
         with torch.no_grad():
             points.copy_(self.points())
 
-    def refit(self, points: torch.Tensor, strokes: torch.Tensor, optimizer=None) -> None:
+    def refit(self, points: torch.Tensor, strokes: torch.Tensor,
+              optimizer: torch.optim.Optimizer | None = None) -> None:
         """Strokes ``strokes`` (M,) int64 were moved in ``points`` (T, N, 4, 2) (re-anchoring):
         refit their coefficients, clear their Adam moments and write ``basis @ coeffs`` back."""
         with torch.no_grad():

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -41,6 +42,11 @@ from vecsketch._checks import describe, require_float, require_shape, require_te
 from vecsketch.bezier import evaluate
 from vecsketch.contours import contour_map, distance_to_region
 from vecsketch.flow import sample_bilinear
+
+if TYPE_CHECKING:
+    from vecsketch.config import SketchConfig
+    from vecsketch.edges import HED
+    from vecsketch.motion import Motion
 
 __all__ = [
     "ReanchorResult",
@@ -347,7 +353,7 @@ class Contours:
         masks: torch.Tensor | None = None,
         *,
         target: str = "contours",
-        model=None,
+        model: HED | None = None,
     ) -> Contours:
         """The contours of ``targets`` (T, 3, H, W) in [0, 1] (the object's silhouette and main
         edges; ``masks`` (T, 1, H, W) bool or None): the one place a run decides which map
@@ -422,8 +428,9 @@ class ReanchorPolicy:
         True
     """
 
-    def __init__(self, config, contours: Contours, motion, widths, colors, process_group=None,
-                 same_life: torch.Tensor | None = None):  # fmt: skip
+    def __init__(self, config: SketchConfig, contours: Contours, motion: Motion,
+                 widths: torch.Tensor, colors: torch.Tensor, process_group: Any = None,
+                 same_life: torch.Tensor | None = None) -> None:  # fmt: skip
         self.config, self.group = config, process_group
         self.same_life = same_life
         if getattr(config, "lifetimes", False) and same_life is None:
@@ -434,7 +441,7 @@ class ReanchorPolicy:
         self.log: list[dict] = []
 
     @staticmethod
-    def is_due(config, step: int, total: int) -> bool:
+    def is_due(config: SketchConfig, step: int, total: int) -> bool:
         """Whether the policy acts before main step ``step`` of ``total``."""
         c = config
         return step > 0 and step % c.reanchor_every == 0 and step <= c.reanchor_until * total

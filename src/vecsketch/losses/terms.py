@@ -97,7 +97,8 @@ def check_requires(name: str, loss: object) -> tuple[str, ...]:
     return tuple(req)
 
 
-def route_terms(terms: Mapping[str, tuple[SketchLoss, float]], *, available: Mapping[str, bool]):
+def route_terms(terms: Mapping[str, tuple[SketchLoss, float]], *, available: Mapping[str, bool]
+                ) -> tuple[dict[str, tuple[SketchLoss, float]], dict[str, tuple[SketchLoss, float]]]:
     """Split ``terms`` into ``(frame_terms, point_terms)`` by what each requires (see the module
     docstring), after checking that the run can supply it.
 
