@@ -72,6 +72,7 @@ def reference(frames, tmp_path_factory) -> torch.Tensor:
     return SketchVideo.load(tmp / "out" / "sketch.npz").points
 
 
+@pytest.mark.slow  # a third CLI run (the default suite stays under 15 minutes)
 def test_two_runs_with_the_same_options_are_identical(reference, frames, tmp_path):
     r = subprocess.run(_command(frames, tmp_path / "out"), env=_env(tmp_path),
                        capture_output=True, text=True, timeout=300)  # fmt: skip
