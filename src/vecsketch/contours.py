@@ -297,9 +297,7 @@ def texture_contours_in_frames(
         raise ValueError(f"max_spread must be an int >= 0, got {describe(max_spread)}")
     t_count, h, w, _ = uv.shape
     if masks is not None:
-        require_tensor("masks", masks)
-        if tuple(masks.shape) != (t_count, 1, h, w):
-            raise ValueError(f"masks must have shape {(t_count, 1, h, w)}, got {tuple(masks.shape)}")
+        require_shape("masks", require_tensor("masks", masks), (t_count, 1, h, w), str((t_count, 1, h, w)))
     with torch.no_grad():
         tex = (tex.detach() > 0.5).to(uv.dtype).to(uv.device)
         texel = 2.0 / tex.shape[-1]
