@@ -107,6 +107,13 @@ class ReanchorResult:
     source_frames: torch.Tensor  # (K,) frame each new stroke was seeded in
 
 
+def _uncovered_pixel(todo: torch.Tensor, t: int, generator: torch.Generator | None) -> int:
+    """The row-major index of one uncovered contour pixel of frame ``t``, drawn uniformly
+    (re-anchoring and renewal seed their new strokes the same way)."""
+    pix = todo[t, 0].flatten().nonzero().flatten()
+    return int(pix[torch.randint(0, pix.numel(), (1,), generator=generator)])
+
+
 def reanchor_strokes(
     points: torch.Tensor,
     *,
@@ -164,8 +171,7 @@ def reanchor_strokes(
     chosen_frames, starts = [], []
     for _ in range(bad.numel()):
         t = int(torch.multinomial(per_frame, 1, generator=generator))
-        pix = todo[t, 0].flatten().nonzero().flatten()
-        k = int(pix[torch.randint(0, pix.numel(), (1,), generator=generator)])
+        k = _uncovered_pixel(todo, t, generator)
         chosen_frames.append(t)
         starts.append(((k % w) + 0.5, (k // w) + 0.5))
         # what this stroke will draw no longer needs another: clear its neighbourhood
@@ -305,8 +311,7 @@ def renew_strokes(
         if float(per_frame.sum()) == 0:
             continue  # nowhere to draw in these frames: the old mark stays (hidden)
         t = a + int(torch.multinomial(per_frame, 1, generator=generator))
-        pix = todo[t, 0].flatten().nonzero().flatten()
-        k = int(pix[torch.randint(0, pix.numel(), (1,), generator=generator)])
+        k = _uncovered_pixel(todo, t, generator)
         xy = torch.tensor([[(k % w) + 0.5, (k // w) + 0.5]], dtype=points.dtype, device=points.device)
         frame = torch.tensor([t], dtype=torch.long, device=points.device)
         new = tangent_strokes(xy, contour_tangents(contours.to(points.device), frame, xy), length)
