@@ -94,6 +94,28 @@ def test_resume_refuses_changed_settings(clip, tmp_path):
     assert len(more.meta["history"]) == 10
 
 
+def test_resume_reads_a_setting_the_checkpoint_predates_as_its_default(clip, tmp_path):
+    """A checkpoint written before a SketchConfig field existed ran as that field's default: it
+    resumes while the field stays at its default, and is refused once it does not."""
+    from vecsketch.checkpoint import load_checkpoint, save_checkpoint
+
+    whole = VideoSketcher(small()).fit(clip, atlas=AffineAtlas(clip), checkpoint_dir=tmp_path)
+    path = tmp_path / "sketch.pt"
+    state = load_checkpoint(path)
+    for newer in ("lifetimes", "lifetime_min_frames", "trajectory", "contour_target"):
+        del state["config"][newer]  # as an older version wrote it
+    save_checkpoint(path, state)
+    again = VideoSketcher(small()).fit(
+        clip, atlas=AffineAtlas(clip), checkpoint_dir=tmp_path, resume=True,
+        callback=lambda i: pytest.fail("nothing left to do"),
+    )  # fmt: skip
+    torch.testing.assert_close(again.points, whole.points, atol=0, rtol=0)
+    with pytest.raises(ValueError, match=r"settings changed \(\['lifetimes'\]\)"):
+        VideoSketcher(small(lifetimes=True)).fit(
+            clip, atlas=AffineAtlas(clip), checkpoint_dir=tmp_path, resume=True
+        )
+
+
 def test_coherent_strokes_follow_the_object(clip):
     """With the true correspondence, strokes move with the object; frame-wise ones do not."""
     from vecsketch.metrics import stroke_jitter

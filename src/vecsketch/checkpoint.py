@@ -152,10 +152,15 @@ def check_resumable(
     *,
     may_change: Collection[str] = (),
     also: str = "",
+    defaults: Mapping[str, Any] | None = None,
 ) -> None:
     """The one check of a resumed run's settings: raise ``ValueError`` naming every setting
     that differs between ``saved`` (the checkpoint's) and ``now`` (this run's), except those in
     ``may_change`` (budgets and display; ``also`` adds words to what may change).
+
+    ``defaults`` (setting -> default value): a setting that ``saved`` lacks is read as its
+    default. A checkpoint written before a setting existed ran as that setting's default (a new
+    setting's default keeps the old behaviour), so it resumes as long as ``now`` leaves it there.
 
     Example:
         >>> from vecsketch.checkpoint import check_resumable
@@ -166,7 +171,11 @@ def check_resumable(
         ... except ValueError as e:
         ...     print(e)
         cannot resume from sketch.pt: settings changed (['seed']); only [] may change
+        >>> check_resumable("sketch.pt", {"seed": 0}, {"seed": 0, "lifetimes": False},
+        ...                 defaults={"lifetimes": False})  # saved before 'lifetimes' existed
     """
+    if defaults:
+        saved = {**{k: v for k, v in defaults.items() if k not in saved}, **saved}
     changed = sorted(k for k in set(saved) | set(now)
                      if k not in may_change and saved.get(k) != now.get(k))  # fmt: skip
     if changed:

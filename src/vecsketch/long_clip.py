@@ -266,7 +266,8 @@ def _load_result(path: Path, index: int, span: tuple[int, int], config: SketchCo
                          f"{span[0]}:{span[1]}")  # fmt: skip
     check_resumable(path, json.loads(state["config"]), config.to_dict(),
                     may_change=RESUMABLE + ("clip_weights",),
-                    also=" (they apply to the chunks still to run)")  # fmt: skip
+                    also=" (they apply to the chunks still to run)",
+                    defaults=SketchConfig().to_dict())  # fmt: skip
     res = ChunkResult(index=index, start=span[0], stop=span[1], points=state["points"],
                       widths=state["widths"], base_widths=state["base_widths"],
                       colors=state["colors"], meta=json.loads(state["meta"]))  # fmt: skip

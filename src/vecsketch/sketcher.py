@@ -433,7 +433,8 @@ class _Run:
             raise ValueError(f"cannot resume from {self.path}: it is not a sketch checkpoint")
         saved = dict(state["config"])
         check_resumable(self.path, saved, c.to_dict(), may_change=RESUMABLE + ("clip_weights",),
-                        also=" (clip_weights for the same clip_model)")  # fmt: skip
+                        also=" (clip_weights for the same clip_model)",
+                        defaults=SketchConfig().to_dict())  # fmt: skip
         T, _, H, W = self.clip.frames.shape
         if tuple(state.get("shape", ())) != (T, H, W):
             raise ValueError(f"cannot resume from {self.path}: it was made for a "
