@@ -39,7 +39,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from bench_raster import PeakRSS  # noqa: E402
-from bench_video import CLIPS, RECEDING, load  # noqa: E402
+from bench_video import CLIPS, RECEDING, load, sketcher_contours  # noqa: E402
 
 #: name -> the fade rule's settings (threshold, softness and sigma as in stroke_visibility;
 #: "smooth": the smoothed value alone instead of its minimum with the raw one; close/open: a
@@ -107,7 +107,6 @@ def smooth_paths(points: torch.Tensor, motion, step: float, iterations: int) -> 
 
 
 def run_clip(name: str, args) -> list[dict]:
-    from vecsketch.init.reanchor import Contours
     from vecsketch.metrics import chamfer_fidelity, default_motion, flicker_ratio, stroke_jitter
     from vecsketch.sketch_video import SketchVideo
     from vecsketch.visibility import contour_distance
@@ -121,9 +120,7 @@ def run_clip(name: str, args) -> list[dict]:
     ours = SketchVideo.load(paths[0])
     base = torch.load(paths[1], weights_only=True).to(torch.float64)
     frame_wise = SketchVideo.load(paths[2])
-    m = clip.masks.to(clip.frames.dtype)
-    contours = Contours.of(clip.frames * m + (1 - m), clip.masks)  # the sketcher's targets
-    distance = contours.distance.to(torch.float64)
+    distance = sketcher_contours(clip).distance.to(torch.float64)
     motion = default_motion(clip)
     print(f"\n== {name}: {clip.num_frames} frames {clip.height}x{clip.width}", flush=True)
 

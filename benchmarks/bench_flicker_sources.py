@@ -39,7 +39,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 
 from bench_raster import PeakRSS  # noqa: E402
-from bench_video import CLIPS, RECEDING, load, parse_overrides, settings, trained_atlas  # noqa: E402
+from bench_video import (  # noqa: E402
+    CLIPS,
+    RECEDING,
+    add_fit_options,
+    load,
+    parse_overrides,
+    settings,
+    trained_atlas,
+)
 
 
 def _span_mean(values: torch.Tensor, lo: int, hi: int) -> float:
@@ -136,14 +144,9 @@ def main() -> None:
     )
     ap.add_argument("--clips", nargs="*", default=["dance-twirl"], choices=CLIPS + tuple(RECEDING))
     ap.add_argument("--parts", type=int, default=5, help="spans of frames to report (default 5)")
-    ap.add_argument("--quick", action="store_true", help="short clips and budgets (minutes)")
-    ap.add_argument("--steps", type=int, help="override the optimisation steps")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--atlas-cache", help="folder of trained atlases (bench_video.py's format)")
+    add_fit_options(ap, "a SketchConfig field of ours (not the frame-wise run); repeatable")
     ap.add_argument("--save", help="folder to save (and with --reuse, read) the two sketch videos")
     ap.add_argument("--reuse", action="store_true", help="read the sketches from --save when there")
-    ap.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
-                    help="a SketchConfig field of ours (not the frame-wise run); repeatable")  # fmt: skip
     ap.add_argument("--json", help="write the results as JSON")
     args = ap.parse_args()
     if args.parts < 1:

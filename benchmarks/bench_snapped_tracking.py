@@ -37,7 +37,16 @@ import torch  # noqa: E402
 
 from bench_raster import PeakRSS  # noqa: E402
 from bench_tradeoff import judge  # noqa: E402
-from bench_video import CLIPS, FLOWS, RECEDING, load, settings, trained_atlas  # noqa: E402
+from bench_video import (  # noqa: E402
+    CLIPS,
+    FLOWS,
+    RECEDING,
+    add_fit_options,
+    load,
+    settings,
+    sketcher_contours,
+    trained_atlas,
+)
 
 
 def nearest_contour(maps: torch.Tensor) -> torch.Tensor:
@@ -101,7 +110,6 @@ def snapped_tracking(maps: torch.Tensor, distance: torch.Tensor, radius: float):
 
 def run_clip(name: str, args) -> list[dict]:
     from vecsketch import VideoSketcher
-    from vecsketch.init.reanchor import Contours
     from vecsketch.metrics import canny_sketch, default_motion, evaluate
 
     clip = load(name, args.quick)
@@ -111,8 +119,7 @@ def run_clip(name: str, args) -> list[dict]:
     motion = default_motion(clip)
     canny = evaluate(canny_sketch(clip), clip, motion=motion, flows=FLOWS)
     steadier = {f: float(canny[f"flicker_{f}"]) for f in FLOWS}
-    m = clip.masks.to(clip.frames.dtype)
-    contours = Contours.of(clip.frames * m + (1 - m), clip.masks)
+    contours = sketcher_contours(clip)
     runs = [("frame-wise", None), ("defaults", None)] + [(f"corrected, r = {r:g} px", r) for r in args.radius]
     rows, fw = [], None
     for label, radius in runs:
@@ -143,10 +150,7 @@ def main() -> None:
     ap.add_argument("--clips", nargs="*", default=["dog", "horsejump-high", "dance-twirl"],
                     choices=CLIPS + tuple(RECEDING))  # fmt: skip
     ap.add_argument("--radius", nargs="*", type=float, default=[3.0, 6.0], help="correction radii, px")
-    ap.add_argument("--quick", action="store_true", help="short clips and budgets (minutes)")
-    ap.add_argument("--steps", type=int, help="override the optimisation steps")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--atlas-cache", help="folder of trained atlases (bench_video.py's format)")
+    add_fit_options(ap)
     ap.add_argument("--json", help="write the rows as JSON")
     args = ap.parse_args()
     if any(r <= 0 for r in args.radius):

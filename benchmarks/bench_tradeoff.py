@@ -41,6 +41,7 @@ from bench_video import (  # noqa: E402
     CLIPS,
     FLOWS,
     RECEDING,
+    add_fit_options,
     hed_row,
     load,
     parse_overrides,
@@ -167,13 +168,8 @@ def main() -> None:
     ap.add_argument("--clips", nargs="*", default=["dog"], choices=CLIPS + tuple(RECEDING))
     ap.add_argument("--scales", nargs="*", type=float, default=[0.0, 1 / 3, 1.0, 10 / 3, 10.0])
     ap.add_argument("--seeds", nargs="*", type=int, default=[0])
-    ap.add_argument("--quick", action="store_true", help="short clips and budgets (minutes)")
-    ap.add_argument("--steps", type=int, help="override the optimisation steps")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--atlas-cache", help="folder of trained atlases (bench_video.py's format)")
+    add_fit_options(ap, "a SketchConfig field of the scaled runs (not the frame-wise one); repeatable")
     ap.add_argument("--no-hed", action="store_true", help="Canny alone as the edge baseline")
-    ap.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
-                    help="a SketchConfig field of the scaled runs (not the frame-wise one); repeatable")  # fmt: skip
     ap.add_argument("--json", help="write the rows as JSON")
     args = ap.parse_args()
     args.overrides = parse_overrides(args.overrides)

@@ -146,6 +146,27 @@ def parse_overrides(items: list[str] | None) -> dict:
     return out
 
 
+def add_fit_options(ap, set_help: str | None = None) -> None:
+    """The options of a script that fits sketches on these clips as this one does: --quick,
+    --steps, --threads, --atlas-cache and, with ``set_help``, --set KEY=VALUE (parse it with
+    :func:`parse_overrides`)."""
+    ap.add_argument("--quick", action="store_true", help="short clips and budgets (minutes)")
+    ap.add_argument("--steps", type=int, help="override the optimisation steps")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--atlas-cache", help="folder of trained atlases (bench_video.py's format)")
+    if set_help is not None:
+        ap.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides", help=set_help)
+
+
+def sketcher_contours(clip):
+    """The contours the sketcher reads for ``clip`` at the defaults: those of its frames
+    whitened outside the masks (``mask_targets``), with the silhouette."""
+    from vecsketch.init.reanchor import Contours
+
+    m = clip.masks.to(clip.frames.dtype)
+    return Contours.of(clip.frames * m + (1 - m), clip.masks)
+
+
 def settings(quick: bool, steps: int | None):
     from vecsketch import SketchConfig
 
